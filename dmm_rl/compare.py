@@ -1,0 +1,212 @@
+"""Run agents x seeds, then tabulate and plot them: the shared body of every recipe.
+
+Each (agent, seed) run is independent, so runs go to a pool of worker processes (one torch thread each);
+``workers=1`` runs them in this process with a per-run progress bar.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import multiprocessing
+import os
+import statistics
+import tempfile
+import warnings
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, TrainResult, train
+
+
+def run_one(config: DQNConfig, make_env: EnvFactory | None = None) -> TrainResult:
+    """One training run, with the modules dropped so that the result pickles small."""
+    result = train(config, make_env)
+    result.actor = result.memory = None
+    return result
+
+
+def run_comparison(
+    base: DQNConfig,
+    agents: dict[str, DMMConfig | None],
+    seeds: Sequence[int],
+    make_env: EnvFactory | None = None,
+    workers: int = 1,
+) -> list[TrainResult]:
+    """Trains every agent (name -> its DMM settings, None for plain DQN) on every seed.
+
+    ``make_env`` must pickle (a module-level function or ``functools.partial``) when ``workers > 1``.
+    Results come back ordered by agent, then seed.
+    """
+    configs = [
+        dataclasses.replace(base, name=name, dmm=dmm, seed=seed, progress=base.progress and workers == 1)
+        for name, dmm in agents.items()
+        for seed in seeds
+    ]
+    if workers == 1:
+        results = [run_one(c, make_env) for c in tqdm(configs, desc="runs", disable=not base.progress)]
+    else:
+        results = []
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(run_one, c, make_env) for c in configs]
+            for future in tqdm(
+                as_completed(futures), total=len(futures), desc="runs", disable=not base.progress
+            ):
+                results.append(future.result())
+    order = {name: i for i, name in enumerate(agents)}
+    return sorted(results, key=lambda r: (order[r.agent], r.seed))
+
+
+# -- tables -------------------------------------------------------------------------------------------------
+def run_rows(results: Sequence[TrainResult]) -> list[dict]:
+    """One row per run: frames to solve, final greedy test mean and max, failures, speed."""
+    return [
+        {
+            "agent": r.agent,
+            "seed": r.seed,
+            "frames": r.frames,
+            "frames_to_solve": r.frames_to_solve,
+            "test_mean": round(statistics.fmean(r.test_returns), 1) if r.test_returns else None,
+            "test_max": max(r.test_returns) if r.test_returns else None,
+            "failures": r.failures,
+            "env_steps_per_s": round(r.env_steps_per_s),
+        }
+        for r in results
+    ]
+
+
+def summary_rows(results: Sequence[TrainResult]) -> list[dict]:
+    """One row per agent: solved runs, median frames to solve (unsolved runs count as +inf, so the median
+    is "not reached" when half or more never solved), mean of the seeds' test means, failures."""
+    rows = []
+    for agent in dict.fromkeys(r.agent for r in results):
+        runs = [r for r in results if r.agent == agent]
+        solve = sorted(r.frames_to_solve if r.frames_to_solve is not None else float("inf") for r in runs)
+        median = statistics.median(solve)
+        test_means = [statistics.fmean(r.test_returns) for r in runs if r.test_returns]
+        rows.append(
+            {
+                "agent": agent,
+                "runs": len(runs),
+                "solved": sum(r.frames_to_solve is not None for r in runs),
+                "median_frames_to_solve": None if median == float("inf") else int(median),
+                "test_mean": round(statistics.fmean(test_means), 1) if test_means else None,
+                "test_mean_sd": round(statistics.stdev(test_means), 1) if len(test_means) > 1 else None,
+                "failures_mean": round(statistics.fmean(r.failures for r in runs), 1),
+                "env_steps_per_s": round(statistics.fmean(r.env_steps_per_s for r in runs)),
+            }
+        )
+    return rows
+
+
+def format_table(rows: Sequence[dict]) -> str:
+    """A GitHub-markdown table of ``rows`` (dicts with the same keys)."""
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    cells = [[("-" if row[k] is None else str(row[k])) for k in keys] for row in rows]
+    lines = ["| " + " | ".join(keys) + " |", "|" + "|".join("---" for _ in keys) + "|"]
+    lines += ["| " + " | ".join(c) + " |" for c in cells]
+    return "\n".join(lines)
+
+
+# -- files --------------------------------------------------------------------------------------------------
+def write_outputs(results: Sequence[TrainResult], out_dir: str | os.PathLike, title: str) -> dict[str, Path]:
+    """Writes runs.csv, summary.md, results.json and curves.png under ``out_dir``; returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs, summary = run_rows(results), summary_rows(results)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(runs[0]))
+    writer.writeheader()
+    writer.writerows(runs)
+    paths = {
+        "runs": out / "runs.csv",
+        "summary": out / "summary.md",
+        "json": out / "results.json",
+        "png": out / "curves.png",
+    }
+    atomic_write_text(paths["runs"], buf.getvalue())
+    atomic_write_text(paths["summary"], format_table(summary) + "\n\n" + format_table(runs) + "\n")
+    atomic_write_text(
+        paths["json"],
+        json.dumps({"title": title, "summary": summary, "runs": [r.to_dict() for r in results]}, indent=1),
+    )
+    plot_curves(results, paths["png"], title)
+    return paths
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Writes ``text`` to a temp file beside ``path``, then renames it over ``path``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _curve(points: Sequence[tuple[int, float]], grid: np.ndarray, smooth: int) -> np.ndarray:
+    """A run's (frames, value) points as a step function on ``grid``; NaN before the first and after the last
+    point (a run that stopped at its target has no data past it)."""
+    if not points:
+        return np.full(len(grid), np.nan)
+    frames, values = np.array(points, dtype=float).T
+    if smooth > 1:  # trailing moving average over `smooth` points
+        values = np.convolve(values, np.ones(smooth), "full")[: len(values)] / np.minimum(
+            np.arange(1, len(values) + 1), smooth
+        )
+    idx = np.searchsorted(frames, grid, side="right") - 1
+    curve = np.where(idx >= 0, values[np.clip(idx, 0, None)], np.nan)
+    return np.where(grid > frames[-1], np.nan, curve)
+
+
+def plot_curves(results: Sequence[TrainResult], path: Path, title: str) -> None:
+    """Training return (10-episode moving average), greedy eval return (mean and band of +-1 sd over seeds)
+    and the final 10-episode test returns per agent, in the style of the paper's Fig. 5."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agents = list(dict.fromkeys(r.agent for r in results))
+    grid = np.linspace(0, max(r.frames for r in results), 200)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), gridspec_kw={"width_ratios": [2, 2, 1]})
+    for agent, color in zip(agents, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        runs = [r for r in results if r.agent == agent]
+        for ax, attr, smooth in ((axes[0], "train_episodes", 10), (axes[1], "eval_history", 1)):
+            curves = np.stack([_curve(getattr(r, attr), grid, smooth) for r in runs])
+            with warnings.catch_warnings():  # all-NaN columns (no run has data there) stay NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, sd = np.nanmean(curves, 0), np.nanstd(curves, 0)
+            ax.plot(grid, mean, color=color, label=f"{agent} ({len(runs)} seeds)")
+            ax.fill_between(grid, mean - sd, mean + sd, color=color, alpha=0.2)
+        tests = [ret for r in runs for ret in r.test_returns]
+        axes[2].boxplot(
+            tests,
+            positions=[agents.index(agent)],
+            widths=0.6,
+            patch_artist=True,
+            boxprops={"facecolor": color, "alpha": 0.4},
+        )
+    axes[0].set(title="training episode return (10-ep. mean)", xlabel="env steps", ylabel="return")
+    axes[1].set(title="greedy evaluation return", xlabel="env steps")
+    axes[2].set(
+        title="final greedy test (all seeds' episodes)", xticks=range(len(agents)), xticklabels=agents
+    )
+    axes[0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)

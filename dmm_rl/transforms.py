@@ -1,0 +1,211 @@
+"""TorchRL transforms around a shared :class:`~dmm_rl.FailureMemory`.
+
+The data path is one-directional: :class:`FailureRecorder` writes failures into the memory, the memory holds
+them, :class:`DMMReward` reads them to penalise rewards (eq. 2 of the paper: ``R' = R - lam * P(s, a)``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from dmm_rl.memory import FailureMemory
+
+Predicate = Callable[[TensorDictBase], torch.Tensor]
+
+
+# -- failure predicates: transition tensordict (time-t keys plus "next") -> bool mask of its batch shape ----
+def terminated_not_truncated(transition: TensorDictBase) -> torch.Tensor:
+    """A failure is an episode that ended by termination, not by a time limit (the default predicate)."""
+    nxt = transition.get("next")
+    terminated = nxt.get("terminated")
+    truncated = nxt.get("truncated", None)
+    return terminated & ~truncated if truncated is not None else terminated
+
+
+def reward_below(threshold: float, reward_key: NestedKey = ("next", "reward")) -> Predicate:
+    """A predicate that marks the transitions whose reward is below ``threshold`` as failures."""
+
+    def predicate(transition: TensorDictBase) -> torch.Tensor:
+        return transition.get(reward_key) < threshold
+
+    predicate.__name__ = f"reward_below({threshold:g})"
+    return predicate
+
+
+# -- transforms ---------------------------------------------------------------------------------------------
+class FailureRecorder(Transform):
+    """Adds ``(s_t, a_t)`` of every transition that ``predicate`` marks as a failure to ``memory``.
+
+    It is an env transform because a failure is an env event: it sees each transition once, at collection
+    time, before the transition is used anywhere, for every sub-env of a batched env, and also in plain
+    ``env.rollout()`` with no buffer or collector. Put it outside worker processes
+    (``TransformedEnv(ParallelEnv(...), recorder)``) so the memory lives in the learner's process.
+
+    Args:
+        memory: the memory to write (shared by reference with the :class:`DMMReward` that reads it).
+        predicate: ``transition -> bool mask`` over the transition tensordict (time-t keys plus ``"next"``);
+            default :func:`terminated_not_truncated`. :func:`reward_below` or any callable also works.
+        observation_key: key of the state ``s_t``.
+        action_key: key of the action ``a_t`` (its encoding: one-hot for discrete actions).
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from dmm_rl import FailureMemory, FailureRecorder
+        >>> memory = FailureMemory(state_dim=4, action_dim=2)
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"), FailureRecorder(memory))
+        >>> _ = env.rollout(1000, break_when_any_done=True)
+        >>> len(memory)  # a random policy drops the pole before 1000 steps
+        1
+    """
+
+    def __init__(
+        self,
+        memory: FailureMemory,
+        predicate: Predicate | None = None,
+        *,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+    ) -> None:
+        if not isinstance(memory, FailureMemory):
+            raise TypeError(f"FailureRecorder: memory must be a FailureMemory, got {type(memory).__name__}.")
+        if predicate is not None and not callable(predicate):
+            raise TypeError(f"FailureRecorder: predicate must be callable, got {predicate!r}.")
+        super().__init__(in_keys=[observation_key, action_key], out_keys=[])
+        self.memory = memory
+        self.predicate = predicate or terminated_not_truncated
+        self.observation_key = observation_key
+        self.action_key = action_key
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        transition = tensordict.copy().set("next", next_tensordict)
+        self.record(transition)
+        return next_tensordict
+
+    def record(self, transition: TensorDictBase) -> int:
+        """Adds the failures of a transition tensordict (any batch shape); returns how many it added."""
+        failed = self.predicate(transition)
+        failed = failed.reshape(transition.batch_size) if failed.numel() == transition.numel() else failed
+        if failed.shape != transition.batch_size or failed.dtype != torch.bool:
+            raise ValueError(
+                f"FailureRecorder: predicate {getattr(self.predicate, '__name__', self.predicate)} must "
+                f"return "
+                f"a bool mask of the batch shape {tuple(transition.batch_size)}, got "
+                f"{failed.dtype} of shape {tuple(failed.shape)}."
+            )
+        if not failed.any():
+            return 0
+        states = transition.get(self.observation_key)[failed]
+        actions = transition.get(self.action_key)[failed]
+        self.memory.add(states.reshape(states.shape[0], -1), actions.reshape(actions.shape[0], -1))
+        return states.shape[0]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Offline use (a batch of transitions with a ``"next"`` entry): records its failures."""
+        self.record(tensordict)
+        return tensordict
+
+
+class DMMReward(Transform):
+    """Penalises the reward near recorded failures: ``reward' = reward - lam * P(s_t, a_t)`` (eq. 2).
+
+    The env's own reward is kept under ``env_reward_key`` for logging. The same class works in two places:
+
+    * in a ``TransformedEnv``: the penalty is computed at collection time, from the memory as it is then;
+    * appended to a replay buffer: the penalty is recomputed at sample time from the memory as it is now,
+      so a transition stored before a failure was recorded is penalised by the current failure set. The
+      base reward is ``("next", env_reward_key)`` when the transition has one, so it is never penalised twice.
+
+    Args:
+        memory: the memory to read (shared by reference with the :class:`FailureRecorder` that writes it;
+            ``clone()`` of this transform keeps sharing it).
+        lam: the penalty weight lambda (>= 0). With a bounded aggregate (``"max"`` or ``"noisy_or"``) and
+            ``lam`` below the smallest per-step reward, every shaped reward stays positive, so ending an
+            episode early never pays; the paper's ``"sum"`` gives no such guarantee.
+        observation_key, action_key, reward_key: where ``s_t``, ``a_t`` and the reward live.
+        env_reward_key: where the unpenalised reward is kept.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from dmm_rl import DMMReward, FailureMemory
+        >>> memory = FailureMemory(state_dim=4, action_dim=2, sigma=0.5, aggregate="max")
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"), DMMReward(memory, lam=0.5))
+        >>> data = env.rollout(5)
+        >>> sorted(k for k in data["next"].keys() if "reward" in k)
+        ['env_reward', 'reward']
+    """
+
+    def __init__(
+        self,
+        memory: FailureMemory,
+        lam: float = 1.0,
+        *,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = "reward",
+        env_reward_key: NestedKey = "env_reward",
+    ) -> None:
+        if not isinstance(memory, FailureMemory):
+            raise TypeError(f"DMMReward: memory must be a FailureMemory, got {type(memory).__name__}.")
+        if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not math.isfinite(lam) or lam < 0:
+            raise ValueError(f"DMMReward: lam must be a finite number >= 0, got {lam!r}.")
+        super().__init__(in_keys=[reward_key], out_keys=[reward_key])
+        self.memory = memory
+        self.register_buffer("lam", torch.tensor(float(lam)))
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.reward_key = reward_key
+        self.env_reward_key = env_reward_key
+
+    def penalised(self, states: torch.Tensor, actions: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        """``reward - lam * P(states, actions)``, for any leading batch shape."""
+        batch = reward.shape[: states.ndim - 1]
+        penalty = self.memory.penalty(states.reshape(batch.numel(), -1), actions.reshape(batch.numel(), -1))
+        return reward - (self.lam * penalty).to(reward.dtype).reshape(
+            batch + (1,) * (reward.ndim - len(batch))
+        )
+
+    # in an env: time-t state and action, time-t+1 reward
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        reward = next_tensordict.get(self.reward_key)
+        next_tensordict.set(self.env_reward_key, reward)
+        next_tensordict.set(
+            self.reward_key,
+            self.penalised(tensordict.get(self.observation_key), tensordict.get(self.action_key), reward),
+        )
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # env_reward is registered like RewardSum's episode_reward: an observation-spec entry, so it needs a
+        # value at reset too.
+        tensordict_reset.set(self.env_reward_key, self.parent.full_reward_spec[self.reward_key].zero())
+        return tensordict_reset
+
+    # in a replay buffer: the whole transition, reward under "next"
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        nxt = tensordict.get("next")
+        reward = nxt.get(self.env_reward_key, None)
+        if reward is None:
+            reward = nxt.get(self.reward_key)
+            nxt.set(self.env_reward_key, reward)
+        nxt.set(
+            self.reward_key,
+            self.penalised(tensordict.get(self.observation_key), tensordict.get(self.action_key), reward),
+        )
+        return tensordict
+
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        output_spec = output_spec.clone()
+        reward_spec = output_spec["full_reward_spec", self.reward_key]
+        output_spec["full_observation_spec", self.env_reward_key] = reward_spec.clone()
+        # The penalty can push a bounded reward below its low bound: the shaped reward is unbounded.
+        output_spec["full_reward_spec", self.reward_key] = Unbounded(
+            shape=reward_spec.shape, dtype=reward_spec.dtype, device=reward_spec.device
+        )
+        return output_spec

@@ -1,0 +1,53 @@
+"""CartPole-v1: DQN vs DQN-DMM over seeds (the paper's Section III.A, Fig. 5).
+
+    python recipes/cartpole.py --agent dqn dmm --seeds 0 1 2 --frames 50000
+
+Prints a table (frames to solve, final 10-episode greedy test mean and max) and writes runs.csv,
+summary.md, results.json and curves.png under results/cartpole/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from dmm_rl.compare import format_table, run_comparison, run_rows, summary_rows, write_outputs
+from dmm_rl.dqn import DMMConfig, DQNConfig
+
+# The state divided by CartPole's failure bounds (x: 2.4, theta: 0.21 rad) and typical velocities, so that
+# sigma is in units of "distance to failure" and no dimension dominates the distance.
+CARTPOLE_SCALE = (2.4, 3.0, 0.21, 3.0)
+
+AGENTS: dict[str, DMMConfig | None] = {
+    "dqn": None,
+    # bounded: P = the nearest failure's kernel, in [0, 1]; lam < 1 (the reward per step) keeps every shaped
+    # reward > 0
+    "dmm": DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=CARTPOLE_SCALE),
+    # the paper's eq. 1-2 as written: unnormalised sum over failures, raw state (falls into the trap)
+    "dmm-paper": DMMConfig(sigma=0.5, lam=1.0, aggregate="sum", state_scale=None),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--agent", nargs="+", default=["dqn", "dmm"], choices=list(AGENTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=30_000, help="env steps per run at most")
+    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument("--out", default="results/cartpole")
+    args = parser.parse_args()
+
+    base = dataclasses.replace(
+        DQNConfig(env_id="CartPole-v1", max_frames=args.frames), log_dir=f"{args.out}/logs"
+    )
+    results = run_comparison(base, {a: AGENTS[a] for a in args.agent}, args.seeds, workers=args.workers)
+    print(format_table(summary_rows(results)), "\n")
+    print(format_table(run_rows(results)))
+    paths = write_outputs(results, args.out, f"CartPole-v1, {args.frames} frames, seeds {args.seeds}")
+    print("\nwrote", ", ".join(str(p) for p in paths.values()))
+
+
+if __name__ == "__main__":
+    main()

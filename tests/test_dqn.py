@@ -1,0 +1,79 @@
+"""The DQN pipeline: both agents run end to end, deterministically, with finite losses."""
+
+import dataclasses
+import math
+
+import pytest
+
+from dmm_rl.compare import run_comparison, summary_rows, write_outputs
+from dmm_rl.dqn import DMMConfig, DQNConfig, train
+
+SHORT = DQNConfig(
+    max_frames=2048,
+    learning_starts=512,
+    updates_per_batch=16,
+    eval_every=1024,
+    eval_episodes=2,
+    test_episodes=2,
+    progress=False,
+    log_dir=None,
+    hidden=(64, 64),
+)
+DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0))
+
+
+@pytest.mark.parametrize("dmm", [None, DMM, dataclasses.replace(DMM, penalty_at="collect")], ids=str)
+def test_short_run_end_to_end(dmm, tmp_path):
+    result = train(dataclasses.replace(SHORT, dmm=dmm, log_dir=str(tmp_path)))
+    assert result.frames == 2048
+    assert result.losses and all(math.isfinite(v) for v in result.losses)
+    assert len(result.eval_history) == 2 and len(result.test_returns) == 2
+    assert (
+        result.failures == len(result.train_episodes) > 0
+    )  # CartPole never truncates in 2k random-ish steps
+    if dmm is not None:
+        assert len(result.memory) == result.failures
+    scalars = tmp_path / f"{result.agent}_seed0" / "scalars"
+    for name in ("train/episode_return", "train/loss", "eval/return"):
+        assert (scalars / f"{name}.csv").read_text().count("\n") >= 2, name
+
+
+def test_same_seed_same_run():
+    a = train(dataclasses.replace(SHORT, max_frames=1024, dmm=DMM, seed=3))
+    b = train(dataclasses.replace(SHORT, max_frames=1024, dmm=DMM, seed=3))
+    c = train(dataclasses.replace(SHORT, max_frames=1024, dmm=DMM, seed=4))
+    assert a.train_episodes == b.train_episodes and a.losses == b.losses
+    assert a.train_episodes != c.train_episodes
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"max_frames": 0}, "max_frames must be a positive int"),
+        ({"eps_end": 0.5, "eps_init": 0.1}, "eps_end <= eps_init"),
+        ({"gamma": 1.5}, "0 < gamma <= 1"),
+    ],
+)
+def test_bad_config(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        DQNConfig(**kwargs)
+    with pytest.raises(ValueError, match="penalty_at"):
+        DMMConfig(penalty_at="later")
+
+
+def test_comparison_in_worker_processes_writes_outputs(tmp_path):
+    base = dataclasses.replace(SHORT, max_frames=1024, eval_every=512)
+    results = run_comparison(base, {"dqn": None, "dmm": DMM}, seeds=[0], workers=2)
+    assert [(r.agent, r.seed) for r in results] == [("dqn", 0), ("dmm", 0)]
+    rows = summary_rows(results)
+    assert [r["agent"] for r in rows] == ["dqn", "dmm"] and rows[0]["solved"] == 0
+    paths = write_outputs(results, tmp_path, "test")
+    assert all(p.stat().st_size > 0 for p in paths.values())
+    assert "| dqn |" in paths["summary"].read_text()
+
+
+@pytest.mark.slow
+def test_dqn_solves_cartpole():
+    """The tuned baseline (SB3 rl-zoo settings) reaches the greedy target within 50k frames."""
+    result = train(DQNConfig(seed=0, max_frames=50_000, progress=False, log_dir=None))
+    assert result.frames_to_solve is not None, result.eval_history
