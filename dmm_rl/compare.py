@@ -25,9 +25,11 @@ from tqdm.auto import tqdm
 from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, TrainResult, train
 
 
-def run_one(config: DQNConfig, make_env: EnvFactory | None = None) -> TrainResult:
+def run_one(
+    config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
+) -> TrainResult:
     """One training run, with the modules dropped so that the result pickles small."""
-    result = train(config, make_env)
+    result = train(config, make_env, make_eval_env)
     result.actor = result.memory = None
     return result
 
@@ -38,10 +40,12 @@ def run_comparison(
     seeds: Sequence[int],
     make_env: EnvFactory | None = None,
     workers: int = 1,
+    make_eval_env: EnvFactory | None = None,
 ) -> list[TrainResult]:
     """Trains every agent (name -> its DMM settings, None for plain DQN) on every seed.
 
-    ``make_env`` must pickle (a module-level function or ``functools.partial``) when ``workers > 1``.
+    The env factories (see :func:`~dmm_rl.dqn.train`) must pickle (module-level functions or
+    ``functools.partial``) when ``workers > 1``.
     Results come back ordered by agent, then seed.
     """
     configs = [
@@ -50,11 +54,13 @@ def run_comparison(
         for seed in seeds
     ]
     if workers == 1:
-        results = [run_one(c, make_env) for c in tqdm(configs, desc="runs", disable=not base.progress)]
+        results = [
+            run_one(c, make_env, make_eval_env) for c in tqdm(configs, desc="runs", disable=not base.progress)
+        ]
     else:
         results = []
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_one, c, make_env) for c in configs]
+            futures = [pool.submit(run_one, c, make_env, make_eval_env) for c in configs]
             for future in tqdm(
                 as_completed(futures), total=len(futures), desc="runs", disable=not base.progress
             ):
@@ -178,7 +184,8 @@ def plot_curves(results: Sequence[TrainResult], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     agents = list(dict.fromkeys(r.agent for r in results))
-    grid = np.linspace(0, max(r.frames for r in results), 200)
+    # an even grid plus each run's last frame, so that a run's final (solving) value is drawn
+    grid = np.union1d(np.linspace(0, max(r.frames for r in results), 200), [r.frames for r in results])
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), gridspec_kw={"width_ratios": [2, 2, 1]})
     for agent, color in zip(agents, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
         runs = [r for r in results if r.agent == agent]
@@ -199,9 +206,7 @@ def plot_curves(results: Sequence[TrainResult], path: Path, title: str) -> None:
         )
     axes[0].set(title="training episode return (10-ep. mean)", xlabel="env steps", ylabel="return")
     axes[1].set(title="greedy evaluation return", xlabel="env steps")
-    axes[2].set(
-        title="final greedy test (all seeds' episodes)", xticks=range(len(agents)), xticklabels=agents
-    )
+    axes[2].set(title="final greedy test returns", xticks=range(len(agents)), xticklabels=agents)
     axes[0].legend()
     fig.suptitle(title)
     fig.tight_layout()

@@ -174,29 +174,33 @@ def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> QValueActor:
 
 @torch.no_grad()
 def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int = 100_000) -> list[float]:
-    """Returns of ``episodes`` greedy episodes."""
+    """Returns of greedy episodes: ``episodes`` rollouts, each giving one return per sub-env of a batched env
+    (a batched eval env runs until its first sub-env is done, so give its sub-envs one episode length)."""
     returns = []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             rollout = env.rollout(max_steps, actor, break_when_any_done=True)
-            returns.append(float(rollout["next", "reward"].sum()))
+            returns += rollout["next", "reward"].sum(dim=rollout.ndim - 1).flatten().tolist()
     return returns
 
 
-def train(config: DQNConfig, make_env: EnvFactory | None = None) -> TrainResult:
+def train(
+    config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
+) -> TrainResult:
     """Trains one agent on one seed; stops at ``config.target_return`` (greedy eval mean) or ``max_frames``.
 
     Args:
         config: the run's settings.
         make_env: builds a fresh, untransformed env with an ``"observation"`` key and a one-hot action;
-            default ``GymEnv(config.env_id)``. Called twice: for training and for evaluation.
+            default ``GymEnv(config.env_id)``.
+        make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
     """
     torch.manual_seed(config.seed)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.num_threads)
     make_env = make_env or (lambda: GymEnv(config.env_id))
     dmm = config.dmm
-    base_env, eval_env = make_env(), make_env()
+    base_env, eval_env = make_env(), (make_eval_env or make_env)()
     base_env.set_seed(config.seed)
     eval_env.set_seed(config.seed + 10_000)
     memory = make_memory(dmm, base_env) if dmm is not None else None
@@ -212,6 +216,7 @@ def train(config: DQNConfig, make_env: EnvFactory | None = None) -> TrainResult:
         init_random_frames=math.ceil(config.learning_starts / config.frames_per_batch)
         * config.frames_per_batch,
         auto_register_policy_transforms=False,
+        track_traj_ids=False,
     )
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
@@ -241,9 +246,12 @@ def train(config: DQNConfig, make_env: EnvFactory | None = None) -> TrainResult:
             result.failures += int(terminated_not_truncated(data).sum())
 
             if result.frames >= config.learning_starts:
+                # One draw for the whole block: uniform sampling with replacement makes it the same as
+                # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once.
+                samples = buffer.sample(config.batch_size * config.updates_per_batch)
                 block_loss = 0.0
-                for _ in range(config.updates_per_batch):
-                    loss_value = loss(buffer.sample())["loss"]
+                for batch in samples.split(config.batch_size):
+                    loss_value = loss(batch)["loss"]
                     optim.zero_grad(set_to_none=True)
                     loss_value.backward()
                     torch.nn.utils.clip_grad_norm_(loss.parameters(), config.grad_clip)
