@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -129,8 +130,8 @@ class TrainResult:
     test_returns: list[float] = field(default_factory=list)
     failures: int = 0  # terminated-not-truncated episodes met in training
     losses: list[float] = field(default_factory=list)  # mean loss per training block
-    wall_time_s: float = 0.0
-    env_steps_per_s: float = 0.0
+    wall_time_s: float = 0.0  # training and periodic evaluation
+    env_steps_per_s: float = 0.0  # training throughput: frames per second of collection and updates
     actor: torch.nn.Module | None = field(default=None, repr=False)
     memory: FailureMemory | None = field(default=None, repr=False)
 
@@ -218,9 +219,10 @@ def train(
         auto_register_policy_transforms=False,
         track_traj_ids=False,
     )
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
-    )
+    # One draw per training block: uniform sampling with replacement makes it the same as
+    # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once per block.
+    block_size = config.batch_size * config.updates_per_batch
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size), batch_size=block_size)
     if dmm is not None and dmm.penalty_at == "sample":
         buffer.append_transform(DMMReward(memory, dmm.lam))
     loss = DQNLoss(actor, loss_function=config.loss_function, delay_value=True, double_dqn=config.double_dqn)
@@ -232,7 +234,7 @@ def train(
 
     result = TrainResult(agent=config.agent, seed=config.seed, frames=0, frames_to_solve=None)
     bar = tqdm(total=config.max_frames, desc=exp_name, disable=not config.progress, unit="frame", leave=False)
-    start, next_eval = time.perf_counter(), config.eval_every
+    start, next_eval, eval_time = time.perf_counter(), config.eval_every, 0.0
     try:
         for data in collector:
             data = data.reshape(-1)
@@ -246,10 +248,10 @@ def train(
             result.failures += int(terminated_not_truncated(data).sum())
 
             if result.frames >= config.learning_starts:
-                # One draw for the whole block: uniform sampling with replacement makes it the same as
-                # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once.
-                samples = buffer.sample(config.batch_size * config.updates_per_batch)
-                block_loss = 0.0
+                block_loss, samples = 0.0, buffer.sample()
+                if memory is not None:  # the mean shaping the block trained on (reward - env_reward)
+                    shaping = samples["next", "reward"] - samples["next", "env_reward"]
+                    _log(logger, "dmm/mean_shaping", float(shaping.mean()), result.frames)
                 for batch in samples.split(config.batch_size):
                     loss_value = loss(batch)["loss"]
                     optim.zero_grad(set_to_none=True)
@@ -267,7 +269,9 @@ def train(
             bar.update(data.numel())
             if result.frames >= next_eval:
                 next_eval += config.eval_every
-                mean_return = sum(evaluate(eval_env, actor, config.eval_episodes)) / config.eval_episodes
+                eval_start = time.perf_counter()
+                mean_return = statistics.fmean(evaluate(eval_env, actor, config.eval_episodes))
+                eval_time += time.perf_counter() - eval_start
                 result.eval_history.append((result.frames, mean_return))
                 _log(logger, "eval/return", mean_return, result.frames)
                 bar.set_postfix(eval=f"{mean_return:.0f}", failures=result.failures)
@@ -277,7 +281,7 @@ def train(
             if result.frames >= config.max_frames:
                 break
         result.wall_time_s = time.perf_counter() - start
-        result.env_steps_per_s = result.frames / result.wall_time_s
+        result.env_steps_per_s = result.frames / (result.wall_time_s - eval_time)
         result.test_returns = evaluate(eval_env, actor, config.test_episodes)
     finally:
         bar.close()
