@@ -49,6 +49,7 @@ class DMMConfig:
     capacity: int = 100_000  # ring buffer size
     penalty_at: str = "sample"  # "sample": in the replay buffer; "collect": in the env
     predicate: Predicate | None = None  # what a failure is; None: terminated and not truncated
+    initial_memory: str | None = None  # a saved FailureMemory to start from (earlier runs, imported logs)
 
     def __post_init__(self) -> None:
         if self.penalty_at not in ("sample", "collect"):
@@ -145,15 +146,21 @@ class TrainResult:
 
 
 def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
-    """A failure memory sized for ``env``'s observation and action encodings."""
-    return FailureMemory(
-        state_dim=env.observation_spec["observation"].shape[-1],
-        action_dim=env.action_spec.shape[-1],
-        sigma=dmm.sigma,
-        capacity=dmm.capacity,
-        state_scale=dmm.state_scale,
-        aggregate=dmm.aggregate,
-    )
+    """A failure memory sized for ``env``'s observation and action encodings, holding the points of
+    ``dmm.initial_memory`` if given (with this config's kernel settings, not the file's)."""
+    dims = {
+        "state_dim": env.observation_spec["observation"].shape[-1],
+        "action_dim": env.action_spec.shape[-1],
+    }
+    kernel = {
+        "sigma": dmm.sigma,
+        "capacity": dmm.capacity,
+        "state_scale": dmm.state_scale,
+        "aggregate": dmm.aggregate,
+    }
+    if dmm.initial_memory is not None:
+        return FailureMemory.load(dmm.initial_memory, **dims, **kernel)
+    return FailureMemory(**dims, **kernel)
 
 
 def make_training_env(base: EnvBase, dmm: DMMConfig | None, memory: FailureMemory | None) -> TransformedEnv:

@@ -4,6 +4,7 @@ import dataclasses
 import math
 
 import pytest
+import torch
 
 from dmm_rl.compare import run_comparison, summary_rows, write_outputs
 from dmm_rl.dqn import DMMConfig, DQNConfig, train
@@ -77,3 +78,23 @@ def test_dqn_solves_cartpole():
     """The tuned baseline (SB3 rl-zoo settings) reaches the greedy target within 50k frames."""
     result = train(DQNConfig(seed=0, max_frames=50_000, progress=False, log_dir=None))
     assert result.frames_to_solve is not None, result.eval_history
+
+
+def test_warm_started_memory(tmp_path):
+    from dmm_rl import FailureMemory
+
+    prior = FailureMemory(4, 2, sigma=1.0)
+    prior.add(torch.zeros(25, 4), torch.eye(2)[[0] * 25])
+    prior.save(tmp_path / "prior.pt")
+    dmm = dataclasses.replace(DMM, initial_memory=str(tmp_path / "prior.pt"))
+    result = train(dataclasses.replace(SHORT, max_frames=1024, dmm=dmm))
+    assert len(result.memory) == 25 + result.failures
+    assert float(result.memory.sigma) == pytest.approx(DMM.sigma)  # the run's kernel, not the file's
+    wrong = FailureMemory(3, 2)
+    wrong.save(tmp_path / "wrong.pt")
+    with pytest.raises(ValueError, match=r"wrong\.pt.*state_dim=3"):
+        train(
+            dataclasses.replace(
+                SHORT, dmm=dataclasses.replace(DMM, initial_memory=str(tmp_path / "wrong.pt"))
+            )
+        )
