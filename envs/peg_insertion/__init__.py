@@ -1,0 +1,40 @@
+"""Peg insertion: a MuJoCo / dm_control stand-in for the DMM paper's robot arm (section III.C).
+
+A square peg on a three-joint wrist must find the square hole (among square, circle, triangle) and an angle at
+which it goes in. Each action runs one whole motion (lift, move or rotate, slow push down); the observation
+is the wrist's force after the push settles, the hole index and the commanded angle.
+
+- `load()`: the dm_control Environment (suite style: `Physics`, `PegInsertion` task, peg_insertion.xml).
+- `PegInsertionEnv`: TorchRL env, one-hot action of 5; `blocked_attempt`: DMM failure predicate.
+- `PegInsertionGymEnv`: gymnasium env (id "dmm_rl/PegInsertion-v0").
+- `agent_steps_per_second()`: the benchmark of agent steps/s.
+"""
+
+from .bench import agent_steps_per_second
+from .gym_env import PegInsertionGymEnv
+from .task import (
+    ACTION_NAMES,
+    HOLE_NAMES,
+    OBSERVATION_SCALE,
+    PegInsertion,
+    Physics,
+    get_model_and_assets,
+    load,
+)
+from .torchrl_env import BLOCKED_FORCE, PegInsertionEnv, blocked_attempt, one_hot_to_index
+
+__all__ = [
+    "ACTION_NAMES",
+    "BLOCKED_FORCE",
+    "HOLE_NAMES",
+    "OBSERVATION_SCALE",
+    "PegInsertion",
+    "PegInsertionEnv",
+    "PegInsertionGymEnv",
+    "Physics",
+    "agent_steps_per_second",
+    "blocked_attempt",
+    "get_model_and_assets",
+    "load",
+    "one_hot_to_index",
+]

@@ -1,0 +1,125 @@
+"""TorchRL env over the dm_control peg-insertion task, and the failure predicate for DMM."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import EnvBase
+
+from .task import ACTION_NAMES, OBSERVATION_BOUNDS, check_action, control, flat_observation, load
+
+BLOCKED_FORCE = 4.0
+"""N. A push that ends above this wrist force without inserting is a blocked attempt. With the default
+geometry a blocked push reads 8 N (4 degrees off, nearly sunk into the chamfer) to 15 N (flat on the plate),
+and an inserted peg about 0 N."""
+
+
+class PegInsertionEnv(EnvBase):
+    """The peg-insertion task as a TorchRL env: one-hot action of 5, one step = one whole wrist motion.
+
+    Keys: "observation" (float32 [3], or [5] with extended_observation: force N, hole index, angle deg[,
+    torque N m, depth mm]) and each of those also under its own name ("force", "hole", "angle", ...) as [1];
+    "reward" [1]; "done", "terminated" (the peg went in) and "truncated" (step budget spent) [1].
+    Keyword arguments go to :func:`envs.peg_insertion.load` (max_steps, start_angle_range_deg,
+    hole_yaw_range_deg, extended_observation, success_depth, success_reward, step_cost, clearance, chamfer).
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = PegInsertionEnv(max_steps=5)
+        >>> check_env_specs(env)
+        >>> td = env.rollout(5, break_when_any_done=False)
+        >>> td["next", "observation"].shape
+        torch.Size([5, 3])
+    """
+
+    def __init__(self, *, device: str | torch.device = "cpu", **load_kwargs) -> None:
+        """Build the dm_control environment and the specs."""
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self._env = load(**load_kwargs)
+        self.obs_keys: tuple[str, ...] = tuple(self._env.observation_spec().keys())
+        low, high = torch.tensor(OBSERVATION_BOUNDS[: len(self.obs_keys)], dtype=torch.float32).T
+        self.observation_spec = Composite(
+            observation=Bounded(
+                low, high, shape=(len(self.obs_keys),), dtype=torch.float32, device=self.device
+            ),
+            **{
+                key: Bounded(low[i], high[i], shape=(1,), dtype=torch.float32, device=self.device)
+                for i, key in enumerate(self.obs_keys)
+            },
+            device=self.device,
+        )
+        self.action_spec = OneHot(n=len(ACTION_NAMES), dtype=torch.int64, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        flag = Categorical(n=2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), device=self.device
+        )
+
+    @property
+    def dm_env(self) -> control.Environment:
+        """The wrapped dm_control Environment (physics at .physics, task at .task)."""
+        return self._env
+
+    def _output(self, observation: dict, terminated: bool, truncated: bool) -> dict:
+        # numpy first, then one torch.from_numpy per entry: torch.tensor() costs several times more per call.
+        obs = flat_observation(observation).astype(np.float32)
+        out = {"observation": torch.from_numpy(obs)}
+        for i, key in enumerate(self.obs_keys):
+            out[key] = torch.from_numpy(obs[i : i + 1].copy())
+        out["terminated"] = torch.from_numpy(np.array([terminated]))
+        out["truncated"] = torch.from_numpy(np.array([truncated]))
+        out["done"] = torch.from_numpy(np.array([terminated or truncated]))
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        timestep = self._env.reset()
+        return TensorDict(
+            self._output(timestep.observation, False, False), batch_size=self.batch_size, device=self.device
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = one_hot_to_index(tensordict.get("action"))
+        task = self._env.task
+        if task.episode_over:
+            raise RuntimeError("the peg-insertion episode is over (done); call reset() before stepping")
+        timestep = self._env.step(action)
+        out = self._output(timestep.observation, task.success, task.truncated)
+        out["reward"] = torch.from_numpy(np.array([timestep.reward], dtype=np.float32))
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Seed the task's start-state generator (start hole, start angle, optional hole yaw)."""
+        self._env.task.seed(seed)
+
+
+def one_hot_to_index(action: torch.Tensor) -> int:
+    """Index of a one-hot action of 5 (any numeric or bool dtype); raise ValueError if it is not one-hot."""
+    n = len(ACTION_NAMES)
+    if not isinstance(action, torch.Tensor) or action.shape != (n,):
+        shape = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action).__name__
+        raise ValueError(f"peg insertion expects a one-hot action tensor of shape ({n},), got {shape}")
+    values = action.detach().cpu().numpy()
+    ones = np.flatnonzero(values)
+    if len(ones) != 1 or values[ones[0]] != 1:
+        raise ValueError(f"peg insertion expects exactly one 1 in the one-hot action, got {action.tolist()}")
+    return check_action(int(ones[0]))
+
+
+def blocked_attempt(td: TensorDictBase, threshold: float = BLOCKED_FORCE) -> torch.Tensor:
+    """Failure predicate for FailureRecorder: the push ended above `threshold` N without inserting.
+
+    Reads ("next", "force") and ("next", "terminated") (this env terminates only on insertion) of a
+    transition tensordict of any batch shape and returns a bool tensor of that batch shape. A blocked push on
+    the last, truncated step is a failure too: truncation ends the episode, it does not undo the attempt.
+    """
+    nxt = td.get("next")
+    for key in ("force", "terminated"):
+        if key not in nxt.keys():
+            raise KeyError(
+                f"blocked_attempt needs ('next', {key!r}) from PegInsertionEnv; keys: {list(nxt.keys())}"
+            )
+    force = nxt.get("force").reshape(td.batch_size)
+    inserted = nxt.get("terminated").reshape(td.batch_size)
+    return (force > threshold) & ~inserted
