@@ -1,11 +1,13 @@
 """Run agents x seeds, then tabulate and plot them: the shared body of every recipe.
 
 Each (agent, seed) run is independent, so runs go to a pool of worker processes (one torch thread each);
-``workers=1`` runs them in this process with a per-run progress bar.
+``workers=1`` runs them in this process with a per-run progress bar. With a checkpoint folder each run saves
+its checkpoints in ``<folder>/<agent>_seed<seed>``, and ``resume`` continues every run from its own.
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import io
@@ -22,14 +24,20 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from dmm_rl import checkpoint
 from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, TrainResult, train
 
 
 def run_one(
-    config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
+    config: DQNConfig,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+    resume: bool = False,
 ) -> TrainResult:
-    """One training run, with the modules dropped so that the result pickles small."""
-    result = train(config, make_env, make_eval_env)
+    """One training run, with the modules dropped so that the result pickles small. With ``resume`` it
+    continues from the run's latest checkpoint, or starts afresh when it has none yet."""
+    found = checkpoint.latest(config.checkpoint_root) if resume else None
+    result = train(config, make_env, make_eval_env, resume=found)
     result.actor = result.memory = None
     return result
 
@@ -41,32 +49,70 @@ def run_comparison(
     make_env: EnvFactory | None = None,
     workers: int = 1,
     make_eval_env: EnvFactory | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool = False,
 ) -> list[TrainResult]:
     """Trains every agent (name -> its DMM settings, None for plain DQN) on every seed.
 
     The env factories (see :func:`~dmm_rl.dqn.train`) must pickle (module-level functions or
-    ``functools.partial``) when ``workers > 1``.
+    ``functools.partial``) when ``workers > 1``. With ``checkpoint_dir``, each run keeps its checkpoints
+    (every ``base.checkpoint_every`` frames) in ``checkpoint_dir/<agent>_seed<seed>``; ``resume`` continues
+    each run from there (a run without a checkpoint yet starts afresh).
     Results come back ordered by agent, then seed.
     """
+    if resume and (checkpoint_dir is None or not Path(checkpoint_dir).is_dir()):
+        raise FileNotFoundError(
+            f"run_comparison: resume needs an existing checkpoint_dir, got {checkpoint_dir!r}."
+        )
     configs = [
         dataclasses.replace(base, name=name, dmm=dmm, seed=seed, progress=base.progress and workers == 1)
         for name, dmm in agents.items()
         for seed in seeds
     ]
+    if checkpoint_dir is not None:
+        configs = [
+            dataclasses.replace(c, checkpoint_dir=str(Path(checkpoint_dir) / c.run_name)) for c in configs
+        ]
     if workers == 1:
         results = [
-            run_one(c, make_env, make_eval_env) for c in tqdm(configs, desc="runs", disable=not base.progress)
+            run_one(c, make_env, make_eval_env, resume)
+            for c in tqdm(configs, desc="runs", disable=not base.progress)
         ]
     else:
         results = []
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_one, c, make_env, make_eval_env) for c in configs]
+            futures = [pool.submit(run_one, c, make_env, make_eval_env, resume) for c in configs]
             for future in tqdm(
                 as_completed(futures), total=len(futures), desc="runs", disable=not base.progress
             ):
                 results.append(future.result())
     order = {name: i for i, name in enumerate(agents)}
     return sorted(results, key=lambda r: (order[r.agent], r.seed))
+
+
+def add_checkpoint_arguments(parser: argparse.ArgumentParser) -> None:
+    """The checkpoint options every recipe takes: ``--checkpoint-every N`` and ``--resume DIR``."""
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        metavar="N",
+        help="save a checkpoint of each run every N frames, in <out>/checkpoints/<agent>_seed<seed>",
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the runs from their checkpoints in DIR (e.g. <out>/checkpoints); new ones go there",
+    )
+
+
+def checkpoint_options(args: argparse.Namespace, out: str | os.PathLike) -> dict:
+    """:func:`run_comparison`'s ``checkpoint_dir`` and ``resume`` from the parsed recipe options."""
+    if args.resume is None and args.checkpoint_every is None:
+        return {}
+    return {
+        "checkpoint_dir": args.resume or str(Path(out) / "checkpoints"),
+        "resume": args.resume is not None,
+    }
 
 
 # -- tables -------------------------------------------------------------------------------------------------

@@ -4,17 +4,22 @@ The two agents differ only in the transforms added: DQN-DMM puts a :class:`~dmm_
 training env and a :class:`~dmm_rl.DMMReward` in the replay buffer (penalty at sample time, the default) or
 in the env (penalty at collection time). Everything else is TorchRL: ``QValueActor`` over an ``MLP``,
 ``EGreedyModule``, ``Collector``, ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``DQNLoss``,
-``HardUpdate``, ``Adam`` and a ``CSVLogger``.
+``HardUpdate``, ``Adam`` and a ``CSVLogger``. A :class:`Trainer` holds the pieces and the loop; with
+``checkpoint_every`` it saves crash-safe checkpoints (:mod:`dmm_rl.checkpoint`), and
+``train(..., resume=DIR)`` continues a run from one, bit for bit on CPU.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import statistics
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictSequential
@@ -27,6 +32,8 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
+from dmm_rl import checkpoint
+from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.memory import FailureMemory
 from dmm_rl.transforms import DMMReward, FailureRecorder, Predicate, terminated_not_truncated
 
@@ -89,10 +96,23 @@ class DQNConfig:
     exp_name: str | None = None  # default: "<agent>_seed<seed>"
     progress: bool = True
     num_threads: int = 1  # torch threads: small nets run fastest on one, and seeds run in parallel
+    checkpoint_every: int | None = None  # env steps between checkpoints (and one at the end); None: none
+    checkpoint_dir: str | None = None  # this run's checkpoint root; default "results/checkpoints/<run_name>"
+    keep_checkpoints: int = 1  # complete checkpoints kept on disk, the newest ones
 
     @property
     def agent(self) -> str:
         return self.name or ("dqn" if self.dmm is None else "dmm")
+
+    @property
+    def run_name(self) -> str:
+        """The run's name in logs and checkpoint folders: ``exp_name`` or ``"<agent>_seed<seed>"``."""
+        return self.exp_name or f"{self.agent}_seed{self.seed}"
+
+    @property
+    def checkpoint_root(self) -> Path:
+        """Where this run's checkpoints go."""
+        return Path(self.checkpoint_dir or f"results/checkpoints/{self.run_name}")
 
     def __post_init__(self) -> None:
         positive = (
@@ -105,9 +125,13 @@ class DQNConfig:
             "eval_every",
             "eval_episodes",
             "num_threads",
+            "keep_checkpoints",
         )
-        for name in positive:
+        optional = ("checkpoint_every",)
+        for name in positive + optional:
             value = getattr(self, name)
+            if value is None and name in optional:
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"DQNConfig: {name} must be a positive int, got {value!r}.")
         if not (0 <= self.eps_end <= self.eps_init <= 1):
@@ -192,8 +216,316 @@ def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int
     return returns
 
 
+class Trainer:
+    """One run of DQN or DQN-DMM: its pieces, built in order, and the training loop over them.
+
+    :meth:`state_dict` / :meth:`load_state_dict` hold everything the loop needs to continue bit for bit on
+    CPU except the replay buffer's contents; :meth:`save_checkpoint` / :meth:`load_checkpoint` put both (the
+    buffer with TorchRL's ``dumps`` / ``loads``) in a crash-safe checkpoint folder
+    (:mod:`dmm_rl.checkpoint`). :func:`train` is the entry point; call :meth:`close` when done.
+
+    Args:
+        config: the run's settings.
+        make_env: builds a fresh, untransformed env with an ``"observation"`` key and a one-hot action;
+            default ``GymEnv(config.env_id)``.
+        make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
+    """
+
+    def __init__(
+        self, config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
+    ) -> None:
+        self.config = c = config
+        torch.manual_seed(c.seed)
+        self._threads = torch.get_num_threads()
+        torch.set_num_threads(c.num_threads)
+        make_env = make_env or (lambda: GymEnv(c.env_id))
+        self.base_env, self.eval_env = make_env(), (make_eval_env or make_env)()
+        self.base_env.set_seed(c.seed)
+        self.eval_env.set_seed(c.seed + 10_000)
+        self.memory = make_memory(c.dmm, self.base_env) if c.dmm is not None else None
+        self.env = make_training_env(self.base_env, c.dmm, self.memory)
+
+        self.actor = make_actor(self.env, c.hidden)
+        self.explore = EGreedyModule(self.env.action_spec, c.eps_init, c.eps_end, c.eps_decay_frames)
+        self.collector = Collector(
+            self.env,
+            TensorDictSequential(self.actor, self.explore),
+            frames_per_batch=c.frames_per_batch,
+            total_frames=math.ceil(c.max_frames / c.frames_per_batch) * c.frames_per_batch,
+            init_random_frames=math.ceil(c.learning_starts / c.frames_per_batch) * c.frames_per_batch,
+            auto_register_policy_transforms=False,
+            track_traj_ids=False,
+        )
+        # One draw per training block: uniform sampling with replacement makes it the same as
+        # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once a block.
+        block_size = c.batch_size * c.updates_per_batch
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.buffer_size), batch_size=block_size)
+        if c.dmm is not None and c.dmm.penalty_at == "sample":
+            self.buffer.append_transform(DMMReward(self.memory, c.dmm.lam))
+        self.loss = DQNLoss(
+            self.actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
+        )
+        self.loss.make_value_estimator(gamma=c.gamma)
+        self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every - 1)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
+        self.logger = CSVLogger(c.run_name, log_dir=c.log_dir) if c.log_dir else None
+
+        self.result = TrainResult(agent=c.agent, seed=c.seed, frames=0, frames_to_solve=None)
+        self.next_eval, self.next_checkpoint = c.eval_every, c.checkpoint_every
+        self.eval_time = self.checkpoint_time = 0.0  # seconds, left out of the throughput
+        if c.checkpoint_every is not None:  # fail now rather than at the first save
+            try:
+                for env in (self.base_env, self.eval_env):
+                    checkpoint.check_env_state(env)
+            except CheckpointError:
+                self.close()
+                raise
+
+    def run(self) -> TrainResult:
+        """Trains until the greedy target or ``max_frames`` (from where a loaded checkpoint left off), saving
+        checkpoints on the way when ``config.checkpoint_every`` is set, then runs the final greedy test."""
+        c, result, memory, loss, optim = self.config, self.result, self.memory, self.loss, self.optim
+        bar = tqdm(
+            total=c.max_frames,
+            initial=result.frames,
+            desc=c.run_name,
+            unit="frame",
+            leave=False,
+            disable=not c.progress,
+        )
+        start = time.perf_counter() - result.wall_time_s  # a resumed run goes on counting its time
+        try:
+            for data in () if self.finished else self.collector:
+                data = data.reshape(-1)
+                self.buffer.extend(data)
+                result.frames += data.numel()
+                self.explore.step(data.numel())
+                done = data["next", "done"].squeeze(-1)
+                for ret in data["next", "episode_reward"][done].flatten().tolist():
+                    result.train_episodes.append((result.frames, ret))
+                    self._log("train/episode_return", ret)
+                result.failures += int(terminated_not_truncated(data).sum())
+
+                if result.frames >= c.learning_starts:
+                    block_loss, samples = 0.0, self.buffer.sample()
+                    if memory is not None:  # the mean shaping the block trained on (reward - env_reward)
+                        shaping = samples["next", "reward"] - samples["next", "env_reward"]
+                        self._log("dmm/mean_shaping", float(shaping.mean()))
+                    for batch in samples.split(c.batch_size):
+                        loss_value = loss(batch)["loss"]
+                        optim.zero_grad(set_to_none=True)
+                        loss_value.backward()
+                        torch.nn.utils.clip_grad_norm_(loss.parameters(), c.grad_clip)
+                        optim.step()
+                        self.target_updater.step()
+                        block_loss += loss_value.detach()
+                    result.losses.append(float(block_loss) / c.updates_per_batch)
+                    self._log("train/loss", result.losses[-1])
+                self._log("train/epsilon", float(self.explore.eps))
+                if memory is not None:
+                    self._log("dmm/failures_in_memory", len(memory))
+
+                bar.update(data.numel())
+                if result.frames >= self.next_eval:
+                    self.next_eval += c.eval_every
+                    eval_start = time.perf_counter()
+                    mean_return = statistics.fmean(evaluate(self.eval_env, self.actor, c.eval_episodes))
+                    self.eval_time += time.perf_counter() - eval_start
+                    result.eval_history.append((result.frames, mean_return))
+                    self._log("eval/return", mean_return)
+                    bar.set_postfix(eval=f"{mean_return:.0f}", failures=result.failures)
+                    if c.target_return is not None and mean_return >= c.target_return:
+                        result.frames_to_solve = result.frames
+
+                result.wall_time_s = time.perf_counter() - start
+                due = c.checkpoint_every is not None and result.frames >= self.next_checkpoint
+                if due or (c.checkpoint_every is not None and self.finished):
+                    while self.next_checkpoint <= result.frames:
+                        self.next_checkpoint += c.checkpoint_every
+                    save_start = time.perf_counter()
+                    self.save_checkpoint()
+                    self.checkpoint_time += time.perf_counter() - save_start
+                if self.finished:
+                    break
+            result.wall_time_s = time.perf_counter() - start
+            busy = result.wall_time_s - self.eval_time - self.checkpoint_time
+            result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
+            result.test_returns = evaluate(self.eval_env, self.actor, c.test_episodes)
+        finally:
+            bar.close()
+        result.actor, result.memory = self.actor, self.memory
+        return result
+
+    @property
+    def finished(self) -> bool:
+        """Training is over: the target was reached, or ``max_frames`` were collected."""
+        return self.result.frames_to_solve is not None or self.result.frames >= self.config.max_frames
+
+    def close(self) -> None:
+        """Stops the collector, closes the eval env and gives back torch's thread count."""
+        self.collector.shutdown()
+        self.eval_env.close()
+        torch.set_num_threads(self._threads)
+
+    def _log(self, name: str, value: float) -> None:
+        if self.logger is not None:
+            self.logger.log_scalar(name, value, step=self.result.frames)
+
+    # -- state ----------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The run's state as tensors, numbers, strings and bytes: Q-network and target network (the loss),
+        optimizer, exploration (eps), target-update counter, failure memory, the collector's counters and its
+        carrier (the current observation and episode sums), both envs' internal state (see
+        :func:`dmm_rl.checkpoint.env_state`), the loop's counters and results, the CSV logs' lengths and the
+        global RNG states. The replay buffer's contents are not in it (:meth:`save_checkpoint` adds them)."""
+        collector = self.collector.state_dict()
+        for key in ("policy_state_dict", "env_state_dict"):  # the actor and the memory are saved on their own
+            collector.pop(key, None)
+        return {
+            "loss": self.loss.state_dict(),
+            "optim": self.optim.state_dict(),
+            "explore": self.explore.state_dict(),
+            "target_updater": {"counter": self.target_updater.counter},
+            "memory": self.memory.state_dict() if self.memory is not None else None,
+            "collector": dict(collector),
+            "carrier": self.collector._carrier.to_dict(),
+            "env": {"state": checkpoint.env_state(self.base_env), "module": self.base_env.state_dict()},
+            "eval_env": {"state": checkpoint.env_state(self.eval_env), "module": self.eval_env.state_dict()},
+            "loop": {
+                "next_eval": self.next_eval,
+                "next_checkpoint": self.next_checkpoint,
+                "eval_time": self.eval_time,
+                "checkpoint_time": self.checkpoint_time,
+            },
+            "result": self.result.to_dict(),
+            "logs": self._log_lengths(),
+            "rng": checkpoint.rng_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restores :meth:`state_dict` into this trainer (built with the same config and env factories)."""
+        self.loss.load_state_dict(state["loss"])
+        self.optim.load_state_dict(state["optim"])
+        self.explore.load_state_dict(state["explore"])
+        self.target_updater.counter = state["target_updater"]["counter"]
+        if self.memory is not None:
+            self.memory.load_state_dict(state["memory"])
+        self.collector.load_state_dict(state["collector"], strict=False)
+        self.collector._carrier.update(state["carrier"])
+        for env, saved in ((self.base_env, state["env"]), (self.eval_env, state["eval_env"])):
+            env.load_state_dict(saved["module"])
+            checkpoint.load_env_state(env, saved["state"])
+        loop = state["loop"]
+        self.next_eval, self.next_checkpoint = loop["next_eval"], loop["next_checkpoint"]
+        self.eval_time, self.checkpoint_time = loop["eval_time"], loop["checkpoint_time"]
+        for name, value in state["result"].items():
+            setattr(self.result, name, value)
+        self._cut_logs(state["logs"])
+        checkpoint.set_rng_state(state["rng"])
+
+    def save_checkpoint(self) -> Path:
+        """Writes ``<checkpoint_root>/ckpt-<frames>`` atomically and points ``latest`` at it (keeping
+        ``config.keep_checkpoints``); returns its folder."""
+        for file in self._log_lengths():  # the logs' lengths in the checkpoint must be on disk too
+            with open(self._log_dir() / file, "rb") as f:
+                os.fsync(f.fileno())
+
+        def write(folder: Path) -> None:
+            checkpoint.save_torch(self.state_dict(), folder / "state.pt")
+            if len(self.buffer):
+                self.buffer.dumps(folder / "buffer")
+
+        meta = {"frames": self.result.frames, "dims": self._dims(), "config": fingerprint(self.config)}
+        root, keep = self.config.checkpoint_root, self.config.keep_checkpoints
+        return checkpoint.save(root, self.result.frames, write, meta, keep=keep)
+
+    def load_checkpoint(self, path: str | os.PathLike) -> Path:
+        """Continues from a checkpoint: ``path`` is a checkpoint folder or a root with a ``latest`` pointer.
+
+        Checks the files (sizes, checksums, format version), then the env's dims and the settings; raises a
+        :class:`~dmm_rl.checkpoint.CheckpointError` naming the file when any does not fit. Returns the folder.
+        """
+        folder, manifest = checkpoint.open_checkpoint(path)
+        where, meta = folder / checkpoint.MANIFEST, manifest["meta"]
+        if meta.get("dims") != self._dims():
+            raise CheckpointError(
+                f"{where}: saved for an env with dims {meta.get('dims')}, this run's env has {self._dims()}."
+            )
+        saved, mine = meta.get("config", {}), fingerprint(self.config)
+        changed = sorted(k for k in saved.keys() | mine.keys() if saved.get(k) != mine.get(k))
+        if changed:
+            diff = "; ".join(f"{k}: saved {saved.get(k)!r}, now {mine.get(k)!r}" for k in changed)
+            raise CheckpointError(f"{where}: saved with other settings ({diff}).")
+        state_file = folder / "state.pt"
+        state = checkpoint.load_torch(state_file)
+        try:
+            if (folder / "buffer").is_dir():
+                self.buffer.loads(folder / "buffer")
+            self.load_state_dict(state)
+        except CheckpointError:
+            raise
+        except Exception as err:  # noqa: BLE001 - a file that passed its checksum but does not fit this run
+            reason = f"{type(err).__name__}: {err}"
+            raise CheckpointError(f"{state_file}: does not fit this run ({reason}).") from None
+        return folder
+
+    def start_logs_empty(self) -> None:
+        """Removes this run's old CSV scalar logs, so that they hold this run's lines only."""
+        self._cut_logs({})
+
+    def _dims(self) -> dict:
+        return {
+            "observation": int(self.env.observation_spec["observation"].shape[-1]),
+            "action": int(self.env.action_spec.shape[-1]),
+        }
+
+    def _log_dir(self) -> Path:
+        return Path(self.logger.experiment.log_dir) / "scalars"
+
+    def _log_lengths(self) -> dict[str, int]:
+        """Bytes in each CSV scalar log of this run (every line is flushed as it is logged)."""
+        if self.logger is None:
+            return {}
+        folder = self._log_dir()
+        return {p.relative_to(folder).as_posix(): p.stat().st_size for p in sorted(folder.rglob("*.csv"))}
+
+    def _cut_logs(self, lengths: dict[str, int]) -> None:
+        """Cuts each CSV log back to ``lengths`` (and removes those not in it): the lines logged after a
+        checkpoint are logged again by the resumed run, so they must not stay twice."""
+        for name, size in self._log_lengths().items():
+            path = self._log_dir() / name
+            if name not in lengths:
+                path.unlink()
+            elif size < lengths[name]:
+                message = f"{path}: {size} bytes, shorter than the {lengths[name]} at the checkpoint."
+                warnings.warn(message, stacklevel=2)
+            else:
+                os.truncate(path, lengths[name])
+
+
+def fingerprint(config: DQNConfig) -> dict:
+    """The settings that make a run what it is, JSON-ready (callables by name); a checkpoint can only be
+    continued with the same ones. ``max_frames`` (a run may be extended), progress and checkpoint options
+    are left out."""
+    free = ("max_frames", "progress", "checkpoint_every", "checkpoint_dir", "keep_checkpoints")
+
+    def plain(value):
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        if callable(value):
+            return f"{getattr(value, '__module__', '?')}.{getattr(value, '__name__', type(value).__name__)}"
+        return value
+
+    return {k: v for k, v in plain(config).items() if k not in free}
+
+
 def train(
-    config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
+    config: DQNConfig,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+    resume: str | os.PathLike | None = None,
 ) -> TrainResult:
     """Trains one agent on one seed; stops at ``config.target_return`` (greedy eval mean) or ``max_frames``.
 
@@ -202,103 +534,22 @@ def train(
         make_env: builds a fresh, untransformed env with an ``"observation"`` key and a one-hot action;
             default ``GymEnv(config.env_id)``.
         make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
+        resume: a checkpoint folder, or a run's checkpoint root (its ``latest``), to continue from; the
+            result is the one the run would have given uninterrupted. None starts afresh, which a run with
+            ``checkpoint_every`` refuses over an existing checkpoint (and its CSV logs start empty).
     """
-    torch.manual_seed(config.seed)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.num_threads)
-    make_env = make_env or (lambda: GymEnv(config.env_id))
-    dmm = config.dmm
-    base_env, eval_env = make_env(), (make_eval_env or make_env)()
-    base_env.set_seed(config.seed)
-    eval_env.set_seed(config.seed + 10_000)
-    memory = make_memory(dmm, base_env) if dmm is not None else None
-    env = make_training_env(base_env, dmm, memory)
-
-    actor = make_actor(env, config.hidden)
-    explore = EGreedyModule(env.action_spec, config.eps_init, config.eps_end, config.eps_decay_frames)
-    collector = Collector(
-        env,
-        TensorDictSequential(actor, explore),
-        frames_per_batch=config.frames_per_batch,
-        total_frames=math.ceil(config.max_frames / config.frames_per_batch) * config.frames_per_batch,
-        init_random_frames=math.ceil(config.learning_starts / config.frames_per_batch)
-        * config.frames_per_batch,
-        auto_register_policy_transforms=False,
-        track_traj_ids=False,
-    )
-    # One draw per training block: uniform sampling with replacement makes it the same as
-    # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once per block.
-    block_size = config.batch_size * config.updates_per_batch
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size), batch_size=block_size)
-    if dmm is not None and dmm.penalty_at == "sample":
-        buffer.append_transform(DMMReward(memory, dmm.lam))
-    loss = DQNLoss(actor, loss_function=config.loss_function, delay_value=True, double_dqn=config.double_dqn)
-    loss.make_value_estimator(gamma=config.gamma)
-    target_updater = HardUpdate(loss, value_network_update_interval=config.target_update_every - 1)
-    optim = torch.optim.Adam(loss.parameters(), lr=config.lr)
-    exp_name = config.exp_name or f"{config.agent}_seed{config.seed}"
-    logger = CSVLogger(exp_name, log_dir=config.log_dir) if config.log_dir else None
-
-    result = TrainResult(agent=config.agent, seed=config.seed, frames=0, frames_to_solve=None)
-    bar = tqdm(total=config.max_frames, desc=exp_name, disable=not config.progress, unit="frame", leave=False)
-    start, next_eval, eval_time = time.perf_counter(), config.eval_every, 0.0
+    trainer = Trainer(config, make_env, make_eval_env)
     try:
-        for data in collector:
-            data = data.reshape(-1)
-            buffer.extend(data)
-            result.frames += data.numel()
-            explore.step(data.numel())
-            done = data["next", "done"].squeeze(-1)
-            for ret in data["next", "episode_reward"][done].flatten().tolist():
-                result.train_episodes.append((result.frames, ret))
-                _log(logger, "train/episode_return", ret, result.frames)
-            result.failures += int(terminated_not_truncated(data).sum())
-
-            if result.frames >= config.learning_starts:
-                block_loss, samples = 0.0, buffer.sample()
-                if memory is not None:  # the mean shaping the block trained on (reward - env_reward)
-                    shaping = samples["next", "reward"] - samples["next", "env_reward"]
-                    _log(logger, "dmm/mean_shaping", float(shaping.mean()), result.frames)
-                for batch in samples.split(config.batch_size):
-                    loss_value = loss(batch)["loss"]
-                    optim.zero_grad(set_to_none=True)
-                    loss_value.backward()
-                    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.grad_clip)
-                    optim.step()
-                    target_updater.step()
-                    block_loss += loss_value.detach()
-                result.losses.append(float(block_loss) / config.updates_per_batch)
-                _log(logger, "train/loss", result.losses[-1], result.frames)
-            _log(logger, "train/epsilon", float(explore.eps), result.frames)
-            if memory is not None:
-                _log(logger, "dmm/failures_in_memory", len(memory), result.frames)
-
-            bar.update(data.numel())
-            if result.frames >= next_eval:
-                next_eval += config.eval_every
-                eval_start = time.perf_counter()
-                mean_return = statistics.fmean(evaluate(eval_env, actor, config.eval_episodes))
-                eval_time += time.perf_counter() - eval_start
-                result.eval_history.append((result.frames, mean_return))
-                _log(logger, "eval/return", mean_return, result.frames)
-                bar.set_postfix(eval=f"{mean_return:.0f}", failures=result.failures)
-                if config.target_return is not None and mean_return >= config.target_return:
-                    result.frames_to_solve = result.frames
-                    break
-            if result.frames >= config.max_frames:
-                break
-        result.wall_time_s = time.perf_counter() - start
-        result.env_steps_per_s = result.frames / (result.wall_time_s - eval_time)
-        result.test_returns = evaluate(eval_env, actor, config.test_episodes)
+        if resume is not None:
+            trainer.load_checkpoint(resume)
+        elif config.checkpoint_every is not None:
+            found = checkpoint.latest(config.checkpoint_root)
+            if found is not None:
+                raise CheckpointError(
+                    f"{found}: a checkpoint of this run exists; continue it with resume="
+                    f"{str(config.checkpoint_root)!r} (a recipe: --resume DIR), or remove it to start afresh."
+                )
+            trainer.start_logs_empty()
+        return trainer.run()
     finally:
-        bar.close()
-        collector.shutdown()
-        eval_env.close()
-        torch.set_num_threads(threads)
-    result.actor, result.memory = actor, memory
-    return result
-
-
-def _log(logger: CSVLogger | None, name: str, value: float, step: int) -> None:
-    if logger is not None:
-        logger.log_scalar(name, value, step=step)
+        trainer.close()

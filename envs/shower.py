@@ -369,6 +369,19 @@ class ShowerEnv(EnvBase):
         else:
             self._generator.manual_seed(int(seed))
 
+    def env_state(self) -> dict[str, torch.Tensor]:
+        """The simulator's state (temperatures, step counts, RNG) for checkpoints (dmm_rl.checkpoint)."""
+        return {
+            "temperature": self._state.temperature.clone(),
+            "steps": self._state.steps.clone(),
+            "generator": self._generator.get_state(),
+        }
+
+    def load_env_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Restores :meth:`env_state`."""
+        self._state = _ShowerState(state["temperature"].to(self.device), state["steps"].to(self.device))
+        self._generator.set_state(state["generator"])
+
     def to(self, device: torch.device | str) -> ShowerEnv:
         """Moves the env (specs, state, generator) to ``device``; the old generator seeds the new one."""
         device = torch.device(device)

@@ -1,17 +1,27 @@
 """CartPole-v1: DQN vs DQN-DMM over seeds (the paper's Section III.A, Fig. 5).
 
-    python recipes/cartpole.py --agent dqn dmm --seeds 0 1 2 --frames 50000
+    python recipes/cartpole.py --agent dqn dmm --seeds 0 1 2 --frames 50000 [--checkpoint-every 5000]
 
 Prints a table (frames to solve, final 10-episode greedy test mean and max) and writes runs.csv,
-summary.md, results.json and curves.png under results/cartpole/.
+summary.md, results.json and curves.png under results/cartpole/. With ``--checkpoint-every N`` each run
+saves a checkpoint every N frames in results/cartpole/checkpoints/<agent>_seed<seed>; a killed comparison
+goes on, to the same result, when the same command is run again with
+``--resume results/cartpole/checkpoints``.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
-from dmm_rl.compare import format_table, run_comparison, run_rows, summary_rows, write_outputs
+from dmm_rl.compare import (
+    add_checkpoint_arguments,
+    checkpoint_options,
+    format_table,
+    run_comparison,
+    run_rows,
+    summary_rows,
+    write_outputs,
+)
 from dmm_rl.dqn import DMMConfig, DQNConfig
 
 # The state divided by CartPole's failure bounds (x: 2.4, theta: 0.21 rad) and typical velocities, so that
@@ -37,12 +47,19 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=30_000, help="env steps per run at most")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
     parser.add_argument("--out", default="results/cartpole")
+    add_checkpoint_arguments(parser)
     args = parser.parse_args()
 
-    base = dataclasses.replace(
-        DQNConfig(env_id="CartPole-v1", max_frames=args.frames), log_dir=f"{args.out}/logs"
+    base = DQNConfig(
+        env_id="CartPole-v1",
+        max_frames=args.frames,
+        log_dir=f"{args.out}/logs",
+        checkpoint_every=args.checkpoint_every,
     )
-    results = run_comparison(base, {a: AGENTS[a] for a in args.agent}, args.seeds, workers=args.workers)
+    agents = {a: AGENTS[a] for a in args.agent}
+    results = run_comparison(
+        base, agents, args.seeds, workers=args.workers, **checkpoint_options(args, args.out)
+    )
     print(format_table(summary_rows(results)), "\n")
     print(format_table(run_rows(results)))
     paths = write_outputs(results, args.out, f"CartPole-v1, {args.frames} frames, seeds {args.seeds}")

@@ -26,7 +26,15 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
-from dmm_rl.compare import format_table, run_comparison, run_rows, summary_rows, write_outputs
+from dmm_rl.compare import (
+    add_checkpoint_arguments,
+    checkpoint_options,
+    format_table,
+    run_comparison,
+    run_rows,
+    summary_rows,
+    write_outputs,
+)
 from dmm_rl.dqn import DMMConfig, DQNConfig
 from envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
 
@@ -114,15 +122,18 @@ def main() -> None:
     parser.add_argument("--raw-obs", action="store_true", help="feed the temperature in degrees")
     parser.add_argument("--no-stop", action="store_true", help="train every frame; solved = stays at max")
     parser.add_argument("--out", default="results/shower")
+    add_checkpoint_arguments(parser)
     args = parser.parse_args()
 
     loc, scale = (0.0, 1.0) if args.raw_obs else (PARAMS.start_temperature, float(PARAMS.start_offset))
     # DMM's distances in degrees whatever the observation: its state_scale undoes the observation's scale
     agents = {a: AGENTS[a] and dataclasses.replace(AGENTS[a], state_scale=(1 / scale,)) for a in args.agent}
     target = None if args.no_stop else TARGET
-    base = dataclasses.replace(BASE, max_frames=args.frames, target_return=target, log_dir=f"{args.out}/logs")
+    base = dataclasses.replace(BASE, max_frames=args.frames, target_return=target, log_dir=f"{args.out}/logs",
+                               checkpoint_every=args.checkpoint_every)
     train_env, eval_env = (functools.partial(make_env, c, loc, scale) for c in (ShowerEnv, EveryStartShower))
-    results = run_comparison(base, agents, args.seeds, train_env, args.workers, eval_env)
+    results = run_comparison(base, agents, args.seeds, train_env, args.workers, eval_env,
+                             **checkpoint_options(args, args.out))
     for r in results:  # the shower never terminates: count the failed (reward -1) steps of training instead
         r.failures = int(sum(PARAMS.episode_len - ret for _, ret in r.train_episodes) // 2)
         r.frames_to_solve = stays_at_max_from(r.eval_history) if args.no_stop else r.frames_to_solve

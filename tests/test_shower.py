@@ -361,3 +361,25 @@ def test_runs_on_cuda():
     assert data.device.type == "cuda" and data["next", "truncated"].sum() == 256
     cpu = ShowerEnv(batch_size=[256]).to("cuda")
     assert cpu.rollout(3)["observation"].device.type == "cuda"
+
+
+def test_env_state_round_trip_continues_identically():
+    env = ShowerEnv(batch_size=[8], noise=1)
+    env.set_seed(0)
+    td = env.reset()
+    for _ in range(5):
+        td = env.step(td.set("action", env.action_spec.rand()))["next"].clone()
+    saved = env.env_state()
+    actions = [env.action_spec.rand() for _ in range(10)]
+
+    def continue_from(e, start):
+        out, t = [], start.clone()
+        for a in actions:
+            t = e.step(t.set("action", a))["next"].clone()
+            out.append(t["observation"])
+        return torch.stack(out)
+
+    first = continue_from(env, td)
+    other = ShowerEnv(batch_size=[8], noise=1)
+    other.load_env_state(saved)
+    torch.testing.assert_close(continue_from(other, td), first, rtol=0, atol=0)

@@ -1,0 +1,80 @@
+"""The ``dmm-rl`` command: one subcommand per job, each a ``_<name>(args) -> exit code`` function.
+
+    dmm-rl import-failures FILE --out MEMORY [--sigma S] [--state-cols ...] [--action-cols ...]
+
+A new subcommand adds its parser in :func:`build_parser` and its function beside the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from dmm_rl.failure_log import load_failures
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``dmm-rl`` argument parser with all subcommands."""
+    parser = argparse.ArgumentParser(prog="dmm-rl", description="dmm_rl: failure-aware RL on TorchRL.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    imp = commands.add_parser(
+        "import-failures",
+        help="read a failure log (CSV, NPZ or a memory .pt) into a FailureMemory file",
+        description="Reads failures (state, action) from a CSV with a header, an NPZ with arrays 'states' "
+        "and 'actions', or a FailureMemory .pt; checks every row, and writes a FailureMemory file for "
+        "DMMConfig.initial_memory. A bad file is rejected whole, naming its row and column.",
+    )
+    imp.add_argument("file", metavar="FILE", help="the failure log: .csv, .npz or .pt")
+    imp.add_argument("--out", required=True, metavar="MEMORY", help="the FailureMemory file to write (.pt)")
+    imp.add_argument("--sigma", type=float, default=0.5, help="the kernel's sigma (default 0.5)")
+    imp.add_argument("--aggregate", choices=["sum", "max", "noisy_or"], default="sum", help="default sum")
+    imp.add_argument("--capacity", type=int, help="ring size (default max(100000, rows))")
+    imp.add_argument("--state-scale", type=float, nargs="+", metavar="X", help="per-dim state scale")
+    imp.add_argument("--state-cols", nargs="+", metavar="NAME", help="CSV state columns (default s0 s1 ...)")
+    imp.add_argument(
+        "--action-cols", nargs="+", metavar="NAME", help="CSV action columns (default a0 a1 ...)"
+    )
+    imp.add_argument("--discrete-actions", type=int, metavar="N", help="the action is an index in [0, N)")
+    imp.add_argument("--state-dim", type=int, help="fail unless the file's state has this dim")
+    imp.add_argument("--action-dim", type=int, help="fail unless the file's action encoding has this dim")
+    imp.add_argument("--format", choices=["csv", "npz", "pt"], help="when the suffix does not say it")
+    imp.set_defaults(run=_import_failures)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs ``dmm-rl`` with ``argv`` (default: the command line); returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (ValueError, OSError) as err:
+        print(f"dmm-rl {args.command}: error: {err}", file=sys.stderr)
+        return 1
+
+
+def _import_failures(args: argparse.Namespace) -> int:
+    kwargs = {"sigma": args.sigma, "aggregate": args.aggregate, "state_scale": args.state_scale}
+    if args.capacity is not None:
+        kwargs["capacity"] = args.capacity
+    memory = load_failures(
+        args.file,
+        state_cols=args.state_cols,
+        action_cols=args.action_cols,
+        discrete_actions=args.discrete_actions,
+        state_dim=args.state_dim,
+        action_dim=args.action_dim,
+        file_format=args.format,
+        **kwargs,
+    )
+    memory.save(args.out)
+    print(
+        f"imported {len(memory)} failures (state_dim {memory.state_dim}, action_dim {memory.action_dim}) "
+        f"from {args.file} into {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""Failure logs of a real machine into a :class:`~dmm_rl.FailureMemory`: CSV, NPZ or the memory's own file.
+
+Each failure is one state vector and one action encoding (one-hot for a discrete action, raw for a continuous
+one). The formats:
+
+- CSV: a header line names the columns. By default the state is in columns ``s0, s1, ...`` and the action in
+  ``a0, a1, ...`` (numbered from 0 without gaps); other columns (time, episode, ...) are ignored. Or name the
+  columns with ``state_cols`` / ``action_cols``. With ``discrete_actions=n`` the action is one column of
+  integer indices in ``[0, n)``, stored one-hot.
+- NPZ: arrays ``states`` ``[N, state_dim]`` and ``actions`` ``[N, action_dim]`` (or ``[N]`` indices with
+  ``discrete_actions``).
+- ``.pt``: a file written by :meth:`FailureMemory.save`.
+
+Every row is checked (the number of fields, numbers, finiteness, the float range of the memory, the dims asked
+for, the action indices) before anything is stored: a bad file raises a ``ValueError`` naming the file, the
+row and the column, and no memory is made.
+
+Examples:
+    >>> from dmm_rl.failure_log import load_failures
+    >>> memory = load_failures("tests/fixtures/failures.csv", sigma=0.3)  # columns s0..s3, a0, a1
+    >>> len(memory), memory.state_dim, memory.action_dim
+    (6, 4, 2)
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dmm_rl.memory import FailureMemory
+
+FORMATS = {".csv": "csv", ".npz": "npz", ".pt": "pt", ".pth": "pt"}
+_DEFAULT_CAPACITY = 100_000
+
+
+@dataclass
+class _Table:
+    """Parsed rows before any check: ``states`` ``[N, S]``, ``actions`` ``[N, A]`` (``[N, 1]`` indices for
+    discrete actions), float64; how to name a row and each column in an error."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    columns: dict[str, list[str]]  # "states" / "actions" -> a label per column
+    row: Callable[[int], str]  # a 0-based row index -> its label
+
+
+def load_failures(
+    path: str | os.PathLike,
+    *,
+    state_cols: Sequence[str] | None = None,
+    action_cols: Sequence[str] | None = None,
+    discrete_actions: int | None = None,
+    state_dim: int | None = None,
+    action_dim: int | None = None,
+    file_format: str | None = None,
+    **memory_kwargs: Any,
+) -> FailureMemory:
+    """Reads the failures of a CSV, NPZ or FailureMemory file into a new :class:`FailureMemory`.
+
+    Args:
+        path: the file; its suffix (``.csv``, ``.npz``, ``.pt``) gives the format unless ``file_format`` does.
+        state_cols, action_cols: CSV column names of the state and the action (default ``s0..``, ``a0..``).
+        discrete_actions: the number of discrete actions when the action is an index (stored one-hot).
+        state_dim, action_dim: the dims the file must have (e.g. your env's); default: whatever it holds.
+        file_format: ``"csv"``, ``"npz"`` or ``"pt"``, for a file whose suffix says otherwise.
+        **memory_kwargs: for :class:`FailureMemory` (``sigma``, ``state_scale``, ``aggregate``, ``capacity``,
+            ...). The capacity defaults to ``max(100_000, rows)``; one smaller than the rows is an error.
+
+    Raises:
+        ValueError: a bad file, naming the file and, for a bad value, its row and column.
+    """
+    path = Path(path)
+    kind = file_format or FORMATS.get(path.suffix.lower())
+    if kind not in FORMATS.values():
+        raise ValueError(
+            f"{path}: unknown failure-log format {file_format or path.suffix!r}; use a .csv, .npz or .pt "
+            f"file (or file_format='csv' | 'npz' | 'pt')."
+        )
+    if discrete_actions is not None and (
+        isinstance(discrete_actions, bool) or not isinstance(discrete_actions, int) or discrete_actions < 1
+    ):
+        raise ValueError(f"load_failures: discrete_actions must be a positive int, got {discrete_actions!r}.")
+    if kind == "pt":
+        dims = {k: v for k, v in (("state_dim", state_dim), ("action_dim", action_dim)) if v is not None}
+        try:
+            return FailureMemory.load(path, **dims, **memory_kwargs)
+        except ValueError as err:
+            message = str(err)
+            raise ValueError(message if str(path) in message else f"{path}: {message}") from None
+    if kind == "csv":
+        table = _read_csv(path, state_cols, action_cols, discrete_actions is not None)
+    else:
+        table = _read_npz(path, discrete_actions is not None)
+    states, actions = _checked(path, table, discrete_actions, memory_kwargs.get("dtype", torch.float32))
+    for name, array, want in (("state", states, state_dim), ("action", actions, action_dim)):
+        if want is not None and array.shape[1] != want:
+            raise ValueError(
+                f"{path}: holds {name} dim {array.shape[1]}, but {name}_dim={want} was asked for."
+            )
+    rows = len(states)
+    capacity = memory_kwargs.pop("capacity", max(_DEFAULT_CAPACITY, rows))
+    if isinstance(capacity, int) and not isinstance(capacity, bool) and rows > capacity:
+        raise ValueError(f"{path}: holds {rows} failures, more than capacity={capacity}; nothing imported.")
+    memory = FailureMemory(states.shape[1], actions.shape[1], capacity=capacity, **memory_kwargs)
+    memory.add(torch.from_numpy(states), torch.from_numpy(actions))
+    return memory
+
+
+def _checked(
+    path: Path, table: _Table, discrete_actions: int | None, dtype: torch.dtype
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every value finite and within the memory dtype's range (beyond it, it would be stored as inf), every
+    action index an integer in range; returns the states and the action encodings."""
+    limit = torch.finfo(dtype).max
+    for part, array in (("states", table.states), ("actions", table.actions)):
+        finite = np.isfinite(array)
+        bad = np.argwhere(~finite | (np.abs(np.where(finite, array, 0.0)) > limit))
+        if len(bad):
+            i, j = (int(k) for k in bad[0])
+            problem = "not finite" if not finite[i, j] else f"beyond the {str(dtype)[6:]} range of the memory"
+            raise ValueError(
+                f"{path}: {table.row(i)}, column {table.columns[part][j]}: {array[i, j]:g} is {problem}; "
+                f"nothing imported."
+            )
+    if discrete_actions is None:
+        return table.states, table.actions
+    index = table.actions[:, 0]
+    bad = np.flatnonzero((index != np.round(index)) | (index < 0) | (index >= discrete_actions))
+    if len(bad):
+        i = int(bad[0])
+        raise ValueError(
+            f"{path}: {table.row(i)}, column {table.columns['actions'][0]}: {index[i]:g} is not an action "
+            f"index in [0, {discrete_actions}); nothing imported."
+        )
+    return table.states, np.eye(discrete_actions)[index.astype(np.int64)]
+
+
+# -- formats ------------------------------------------------------------------------------------------------
+def _read_csv(
+    path: Path, state_cols: Sequence[str] | None, action_cols: Sequence[str] | None, discrete: bool
+) -> _Table:
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if header is None:
+                raise ValueError(f"{path}: empty; a CSV failure log starts with a header naming its columns.")
+            header = [name.strip() for name in header]
+            dupes = sorted({n for n in header if header.count(n) > 1})
+            if dupes:
+                raise ValueError(f"{path}: the header names column(s) {dupes} more than once.")
+            columns = {
+                "states": _columns(path, header, state_cols, "s", "state_cols"),
+                "actions": _columns(path, header, action_cols, "a", "action_cols"),
+            }
+            if discrete and len(columns["actions"]) != 1:
+                raise ValueError(
+                    f"{path}: discrete_actions needs one action column of indices, got {columns['actions']}."
+                )
+            index = {name: i for i, name in enumerate(header)}
+            values: dict[str, list[list[float]]] = {"states": [], "actions": []}
+            lines = []
+            for fields in reader:
+                if not fields:  # a blank line
+                    continue
+                lines.append(reader.line_num)
+                where = f"{path}: row {len(lines)} (line {reader.line_num})"
+                if len(fields) != len(header):
+                    raise ValueError(f"{where}: {len(fields)} fields, the header has {len(header)}.")
+                for part, names in columns.items():
+                    values[part].append([_number(where, name, fields[index[name]]) for name in names])
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a text (CSV) file ({err}).") from None
+    except csv.Error as err:
+        raise ValueError(f"{path}: not a readable CSV file ({err}).") from None
+    arrays = {
+        part: np.array(values[part], dtype=np.float64).reshape(-1, len(names))
+        for part, names in columns.items()
+    }
+    labels = {part: [repr(n) for n in names] for part, names in columns.items()}
+    return _Table(arrays["states"], arrays["actions"], labels, lambda i: f"row {i + 1} (line {lines[i]})")
+
+
+def _columns(
+    path: Path, header: list[str], chosen: Sequence[str] | None, prefix: str, option: str
+) -> list[str]:
+    """The named columns (all in the header), or the numbered ``<prefix>0, <prefix>1, ...`` ones."""
+    if chosen is not None:
+        chosen = list(chosen)
+        missing = [name for name in chosen if name not in header]
+        if not chosen or missing:
+            raise ValueError(
+                f"{path}: {option} names column(s) {missing or chosen} not in its header {header}."
+            )
+        return chosen
+    numbered = sorted((int(m.group(1)), n) for n in header if (m := re.fullmatch(rf"{prefix}(\d+)", n)))
+    if not numbered:
+        raise ValueError(
+            f"{path}: no columns {prefix}0, {prefix}1, ... in its header {header}; name them so, or pass "
+            f"{option} (--{option.replace('_', '-')})."
+        )
+    if [i for i, _ in numbered] != list(range(len(numbered))):
+        raise ValueError(
+            f"{path}: columns {[n for _, n in numbered]} must be numbered {prefix}0, {prefix}1, ... "
+            f"without gaps."
+        )
+    return [n for _, n in numbered]
+
+
+def _number(where: str, column: str, cell: str) -> float:
+    """A cell's number; non-finite values pass here and are rejected, with the others, by ``_checked``."""
+    text = cell.strip()
+    if not text:
+        raise ValueError(f"{where}, column {column!r}: empty; nothing imported.")
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(
+            f"{where}, column {column!r}: not a number ({text[:40]!r}); nothing imported."
+        ) from None
+
+
+def _read_npz(path: Path, discrete: bool) -> _Table:
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise ValueError(f"{path}: not a readable NPZ file ({type(err).__name__}: {err}).") from None
+    for name in ("states", "actions"):
+        if name not in arrays:
+            raise ValueError(f"{path}: has no array {name!r} (it has {sorted(arrays)}).")
+    states, actions = arrays["states"], arrays["actions"]
+    if discrete and actions.ndim == 1:
+        actions = actions[:, None]
+    for name, array in (("states", states), ("actions", actions)):
+        if array.ndim != 2 or (name == "actions" and discrete and array.shape[1] != 1):
+            want = "[N] or [N, 1] action indices" if name == "actions" and discrete else "2 dims [N, dim]"
+            raise ValueError(f"{path}: array {name!r} has shape {array.shape}, expected {want}.")
+        if array.dtype.kind not in "biuf":
+            raise ValueError(f"{path}: array {name!r} has dtype {array.dtype}, expected numbers.")
+    if len(states) != len(actions):
+        raise ValueError(f"{path}: {len(states)} states but {len(actions)} actions.")
+    labels = {
+        name: [f"{j} of {name!r}" for j in range(a.shape[1])]
+        for name, a in (("states", states), ("actions", actions))
+    }
+    return _Table(states.astype(np.float64), actions.astype(np.float64), labels, lambda i: f"row {i}")
