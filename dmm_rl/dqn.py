@@ -266,7 +266,8 @@ class Trainer:
             self.actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
         )
         self.loss.make_value_estimator(gamma=c.gamma)
-        self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every - 1)
+        # torchrl >= 0.15: HardUpdate copies every `value_network_update_interval` step() calls
+        self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
         self.logger = CSVLogger(c.run_name, log_dir=c.log_dir) if c.log_dir else None
 

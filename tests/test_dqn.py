@@ -98,3 +98,27 @@ def test_warm_started_memory(tmp_path):
                 SHORT, dmm=dataclasses.replace(DMM, initial_memory=str(tmp_path / "wrong.pt"))
             )
         )
+
+
+def test_target_network_is_copied_every_target_update_every_steps():
+    from dmm_rl.dqn import Trainer
+
+    trainer = Trainer(dataclasses.replace(SHORT, target_update_every=3))
+    try:
+        online = trainer.loss.value_network_params
+        target = trainer.loss.target_value_network_params
+        copies = []
+        for _ in range(7):
+            online.apply(lambda p: p.data.add_(1.0))  # make the online net differ from the target
+            trainer.target_updater.step()
+            copies.append(
+                bool(
+                    torch.equal(
+                        online["module", "0", "module", "0", "weight"].data,
+                        target["module", "0", "module", "0", "weight"].data,
+                    )
+                )
+            )
+    finally:
+        trainer.close()
+    assert copies == [False, False, True, False, False, True, False]
