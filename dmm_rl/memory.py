@@ -4,6 +4,10 @@ A fixed-capacity ring of failure points (s_i, a_i) held as registered buffers, s
 ``state_dict`` of any TorchRL transform, env or replay buffer that holds it, and can be shared by reference
 between a :class:`~dmm_rl.FailureRecorder` (which writes it) and a :class:`~dmm_rl.DMMReward` (which
 reads it).
+
+The penalty has two paths with one result (within ``1e-6 + 1e-5 * P`` of the exact float64 value): the dense
+exact form, and a tiled index with a per-query truncation bound (:mod:`dmm_rl.penalty`) that the memory
+builds lazily, keeps outside the ``state_dict``, and picks by itself where it pays.
 """
 
 from __future__ import annotations
@@ -14,13 +18,28 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
+from dmm_rl import penalty as kernels
+
 FORMAT_VERSION = 1
-AGGREGATES = ("sum", "max", "noisy_or")
+AGGREGATES = kernels.AGGREGATES
+PENALTY_MODES = ("auto", "dense", "indexed")
 # Bytes a penalty() call may use for its [queries x memory-chunk] temporaries.
 _CHUNK_BYTES = 64 * 2**20
+# "auto" indexes a memory of at least this many points, by aggregate and by the dimension d of the indexed
+# vectors (the state alone when the actions are discrete; the first key >= d applies): the crossovers
+# measured on one CPU thread, states ~ N(0, 1), sigma 0.3, B = 256 (recipes/bench_penalty.py; indexed /
+# dense = 1 at about 3e3 points for "max", 2e3-8e3 for "noisy_or", 1.2e4-2.5e4 for "sum", which needs ~6
+# sigma of support to stay within 1e-5 of P).
+_INDEX_MIN_SIZE = {
+    "max": {2: 3_000, 4: 3_000, 6: 4_000, 8: 5_000, 10: 8_000},
+    "noisy_or": {2: 2_500, 4: 5_000, 6: 6_000, 8: 8_000, 10: 15_000},
+    "sum": {2: 25_000, 4: 15_000, 6: 18_000, 8: 20_000, 10: 40_000},
+}
+_INDEX_MAX_DIM = 10
 
 
 class FailureMemory(nn.Module):
@@ -45,6 +64,9 @@ class FailureMemory(nn.Module):
             and ``"noisy_or"`` (``1 - prod_i (1 - k_i)``) are bounded in ``[0, 1]``, so ``lam * P`` never
             exceeds ``lam``.
         dtype: storage and compute dtype (float32 default; float64 for exact reference work).
+        penalty_mode: ``"auto"`` (dense for small memories, high dimensions or non-CPU devices, indexed
+            where it pays), or ``"dense"`` / ``"indexed"`` to force a path (tests, benchmarks). A compute
+            choice, not part of :meth:`config`; also settable as the attribute ``penalty_mode``.
 
     Examples:
         >>> import torch
@@ -66,6 +88,7 @@ class FailureMemory(nn.Module):
         state_scale: float | Sequence[float] | torch.Tensor | None = None,
         aggregate: str = "sum",
         dtype: torch.dtype = torch.float32,
+        penalty_mode: str = "auto",
     ) -> None:
         super().__init__()
         for name, value in (("state_dim", state_dim), ("action_dim", action_dim), ("capacity", capacity)):
@@ -80,12 +103,26 @@ class FailureMemory(nn.Module):
         self.action_dim = action_dim
         self.capacity = capacity
         self.aggregate = aggregate
+        self.penalty_mode = penalty_mode
         self.register_buffer("sigma", torch.tensor(float(sigma), dtype=dtype))
         self.register_buffer("state_scale", _as_scale(state_scale, state_dim, dtype))
         self.register_buffer("states", torch.zeros(capacity, state_dim, dtype=dtype))
         self.register_buffer("actions", torch.zeros(capacity, action_dim, dtype=dtype))
         # Points ever added; the ring's next slot is total_added % capacity.
         self.register_buffer("total_added", torch.zeros((), dtype=torch.long))
+        # The derived index (not persisted): rebuilt lazily, dropped on clear / load_state_dict.
+        self._generation = 0
+        self._cache: _IndexCache | None = None
+
+    @property
+    def penalty_mode(self) -> str:
+        return self._penalty_mode
+
+    @penalty_mode.setter
+    def penalty_mode(self, mode: str) -> None:
+        if mode not in PENALTY_MODES:
+            raise ValueError(f"FailureMemory: penalty_mode must be one of {PENALTY_MODES}, got {mode!r}.")
+        self._penalty_mode = mode
 
     # -- size -------------------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -120,38 +157,160 @@ class FailureMemory(nn.Module):
     def clear(self) -> None:
         """Forgets every failure point."""
         self.total_added.zero_()
+        self.invalidate_index()
+
+    def invalidate_index(self) -> None:
+        """Drops the derived index (done by ``clear`` and ``load_state_dict``; call it after writing the
+        buffers by hand). ``add`` needs none: the index covers the new points with a dense tail."""
+        self._generation += 1
+        self._cache = None
 
     # -- reading ----------------------------------------------------------------------------------------
     def penalty(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The penalty ``P(s, a)`` of each query pair: ``[B, state_dim]``, ``[B, action_dim]`` -> ``[B]``.
 
-        Exact (no truncation), computed in the memory's dtype and chunked over the memory so that the
-        temporaries stay under 64 MB whatever its size. An empty memory gives zeros.
+        Dense: exact, in the memory's dtype, chunked over the memory so that the temporaries stay under
+        64 MB whatever its size. Indexed (see ``penalty_mode``): within ``1e-6 + 1e-5 * P`` of the exact
+        float64 value. An empty memory gives zeros.
         """
         states, actions = self._check_pairs(states, actions, "penalty")
-        queries = self._join(states, actions)
+        if len(self) == 0 or states.shape[0] == 0:
+            return states.new_zeros(states.shape[0])
+        if self.penalty_path == "indexed":
+            return self._indexed(states, actions[:, None, :])[:, 0]
+        return self._dense(self._join(states, actions))
+
+    def penalty_all_actions(self, states: torch.Tensor) -> torch.Tensor:
+        """``P(s, a)`` for every discrete action of each state: ``[B, state_dim]`` -> ``[B, action_dim]``,
+        column ``a`` for the one-hot action ``a`` (TorchRL's ``OneHot`` encoding).
+
+        With a factorised index the tile values of a state are computed once and weighted per action.
+        """
+        eye = torch.eye(self.action_dim, dtype=self.dtype, device=self.states.device)
+        states, _ = self._check_pairs(states, eye[:1].expand(len(states), -1), "penalty_all_actions")
+        batch, n_act = states.shape[0], self.action_dim
+        if len(self) == 0 or batch == 0:
+            return states.new_zeros(batch, n_act)
+        if self.penalty_path == "indexed":
+            return self._indexed(states, eye.expand(batch, -1, -1))
+        joined = self._join(states.repeat_interleave(n_act, 0), eye.repeat(batch, 1))
+        return self._dense(joined).reshape(batch, n_act)
+
+    @property
+    def penalty_path(self) -> str:
+        """The path :meth:`penalty` takes now: ``"dense"`` or ``"indexed"``."""
+        if self.penalty_mode != "auto":
+            return self.penalty_mode
         size = len(self)
-        if size == 0 or queries.shape[0] == 0:
-            return queries.new_zeros(queries.shape[0])
+        if self.states.device.type != "cpu" or size < min(_INDEX_MIN_SIZE[self.aggregate].values()):
+            return "dense"
+        cache = self._prepared()
+        return "indexed" if cache.index is not None else "dense"
+
+    def _dense(self, queries: torch.Tensor) -> torch.Tensor:
+        size = len(self)
         points = self._join(self.states[:size], self.actions[:size])
-        inv_two_var = 1.0 / (2.0 * self.sigma**2)
-        # Query blocks of <= 4096 rows times memory chunks of `cols` points: two [rows, cols] temporaries.
-        rows = min(queries.shape[0], 4096)
-        cols = max(1, _CHUNK_BYTES // (2 * queries.element_size() * rows))
-        out = []
-        for q in queries.split(rows):
-            acc = q.new_full((q.shape[0],), -math.inf) if self.aggregate == "max" else q.new_zeros(q.shape[0])
-            for p in points.split(cols):
-                d2 = torch.cdist(q, p, compute_mode="donot_use_mm_for_euclid_dist").square_()
-                k = d2.mul_(-inv_two_var).exp_()
-                if self.aggregate == "sum":
-                    acc += k.sum(1)
-                elif self.aggregate == "max":
-                    acc = torch.maximum(acc, k.amax(1))
-                else:  # noisy_or accumulates log prod(1 - k_i)
-                    acc += torch.log1p(-k).sum(1)
-            out.append(-torch.expm1(acc) if self.aggregate == "noisy_or" else acc)
-        return torch.cat(out)
+        partial = kernels.dense_partial(queries, points, self._inv_two_var(), self.aggregate, _CHUNK_BYTES)
+        return kernels.floor(kernels.finish(partial, self.aggregate), size, self.dtype)
+
+    def _inv_two_var(self) -> float:
+        return 1.0 / (2.0 * float(self.sigma) ** 2)
+
+    def _indexed(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Indexed penalty for ``A`` actions per state (``actions``: ``[B, A, action_dim]``) -> ``[B, A]``."""
+        cache = self._prepared(build=True)
+        index, total = cache.index, int(self.total_added)
+        device = states.device
+        batch, n_act = actions.shape[:2]
+        flat = (states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
+        n_tail = total - cache.built_total
+        slots = torch.arange(cache.built_total, total, device=self.states.device) % self.capacity
+        extent = max(index.max_abs, float(self._join(*flat).abs().max()))
+        if n_tail > 0:
+            extent = max(extent, float(self._join(self.states[slots], self.actions[slots]).abs().max()))
+        if extent > kernels.MAX_ABS:  # such coordinates overflow the float32 bounds and meet the FAR markers
+            return self._dense(self._join(*flat)).reshape(batch, n_act)
+        states, actions = states.cpu().double(), actions.cpu().double()
+        inv_two_var = self._inv_two_var()
+        scaled = states / self.state_scale.cpu().double() if self.state_scale.numel() else states
+        joined = torch.cat([scaled.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1)], 1)
+        # the tail: points written since the build, exact and dense; their old points leave the index
+        if total > cache.synced_total:
+            new = torch.arange(cache.synced_total, total) % self.capacity
+            index.remove_slots(new)
+            cache.synced_total = total
+        base = joined.new_zeros(batch * n_act)
+        if n_tail > 0:
+            tail_states = self.states[slots].cpu().double()
+            if self.state_scale.numel():
+                tail_states = tail_states / self.state_scale.cpu().double()
+            tail = torch.cat([tail_states, self.actions[slots].cpu().double()], 1)
+            base = kernels.dense_partial(joined, tail, inv_two_var, self.aggregate, _CHUNK_BYTES)
+        if cache.groups is None:  # one group of joined vectors
+            q, log_w = joined, joined.new_zeros(batch * n_act, 1, 1)
+        else:
+            per_state = self.aggregate != "noisy_or" or n_act == 1  # noisy_or weights inside log1p
+            if per_state:
+                q, acts = scaled, actions
+            else:
+                q, acts = scaled.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, 1, -1)
+            log_w = -inv_two_var * (acts[:, :, None, :] - cache.groups).square().sum(-1)
+        base = base.reshape(q.shape[0], -1)
+        partial = index.query(q, log_w, base, self.aggregate, inv_two_var, self.dtype)
+        p = kernels.floor(kernels.finish(partial, self.aggregate), len(self), self.dtype)
+        return p.reshape(batch, n_act).to(device=device, dtype=self.dtype)
+
+    def _prepared(self, build: bool = False) -> _IndexCache:
+        """The current index cache, rebuilt when stale (new memory, too long a tail, other buffers)."""
+        total, size = int(self.total_added), len(self)
+        scale = tuple(self.state_scale.tolist())
+        key = (self._generation, self.states.data_ptr(), self.dtype, scale)
+        cache = self._cache
+        if (
+            cache is None
+            or cache.key != key
+            or total < cache.built_total
+            or total - cache.built_total > cache.tail_limit
+            or (build and cache.index is None)
+        ):
+            cache = self._cache = self._build(key, total, size, force=build)
+        return cache
+
+    def _build(self, key: tuple, total: int, size: int, force: bool) -> _IndexCache:
+        actions = self.actions[:size].cpu()
+        found = kernels.discrete_groups(actions)
+        factorised = found is not None
+        dim = self.state_dim + (0 if factorised else self.action_dim)
+        thresholds = _INDEX_MIN_SIZE[self.aggregate].items()
+        min_size = min((n for d, n in thresholds if d >= dim), default=None)
+        wanted = force or (
+            self.states.device.type == "cpu"
+            and dim <= _INDEX_MAX_DIM
+            and min_size is not None
+            and size >= min_size
+        )
+        # new points wait in a dense tail until there are this many (distinct slots: < capacity)
+        tail_limit = int(min(4096, max(256, size // 16), max(1, self.capacity // 2)))
+        if not wanted:
+            return _IndexCache(key, total, total, tail_limit, None, None)
+        states = self.states[:size].cpu().double()
+        if self.state_scale.numel():
+            states = states / self.state_scale.cpu().double()
+        if found is not None:
+            groups, group_of = found
+            coords, n_groups = states, len(groups)
+        else:
+            coords = torch.cat([states, actions.double()], 1)
+            groups, group_of, n_groups = None, torch.zeros(size, dtype=torch.long), 1
+        index = kernels.TileIndex(
+            coords.numpy(),
+            np.arange(size),
+            group_of.numpy(),
+            n_groups,
+            *kernels.tile_size(size, self.aggregate),
+            capacity=self.capacity,
+        )
+        return _IndexCache(key, total, total, tail_limit, index, None if groups is None else groups.double())
 
     # -- persistence ------------------------------------------------------------------------------------
     def config(self) -> dict:
@@ -181,6 +340,15 @@ class FailureMemory(nn.Module):
             "actions": self.actions[order].cpu().clone(),
         }
         atomic_torch_save(payload, path)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike, **kwargs) -> FailureMemory:
+        """A memory holding the failures of a log: CSV, NPZ or a saved memory; every row is validated and a
+        bad file is rejected whole (see :func:`dmm_rl.failure_log.load_failures` for the formats and
+        ``kwargs``)."""
+        from dmm_rl.failure_log import load_failures  # failure_log imports this module
+
+        return load_failures(path, **kwargs)
 
     @classmethod
     def load(cls, path: str | os.PathLike, **overrides) -> FailureMemory:
@@ -238,6 +406,7 @@ class FailureMemory(nn.Module):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
+        self.invalidate_index()
 
     # -- helpers ----------------------------------------------------------------------------------------
     def _check_pairs(
@@ -267,6 +436,23 @@ class FailureMemory(nn.Module):
         if self.state_scale.numel():
             states = states / self.state_scale
         return torch.cat([states, actions], dim=-1)
+
+
+class _IndexCache:
+    """The derived index of a memory and what it was built from (``key``, ``built_total``); ``synced_total``
+    is how far overwritten slots have been dropped from it. ``index`` is None when dense was chosen."""
+
+    def __init__(
+        self,
+        key: tuple,
+        built_total: int,
+        synced_total: int,
+        tail_limit: int,
+        index: kernels.TileIndex | None,
+        groups: torch.Tensor | None,
+    ) -> None:
+        self.key, self.built_total, self.synced_total = key, built_total, synced_total
+        self.tail_limit, self.index, self.groups = tail_limit, index, groups
 
 
 def _check_sigma(sigma: float) -> None:

@@ -58,8 +58,6 @@ def test_npz_fixture_and_own_format(tmp_path):
 
 
 def test_from_file_delegates():
-    if not hasattr(FailureMemory, "from_file"):
-        pytest.skip("FailureMemory.from_file is not there yet (it delegates to load_failures)")
     memory = FailureMemory.from_file(FIXTURES / "failures.csv", sigma=0.3)
     assert torch.equal(memory.states[:6], STATES)
 
