@@ -37,6 +37,8 @@ import numpy as np
 import torch
 from torchrl.envs import EnvBase, TransformedEnv
 
+from dmm_rl import atomic
+
 FORMAT = "dmm_rl.checkpoint"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -92,12 +94,12 @@ def save(
             f.flush()
             os.fsync(f.fileno())
         for folder in [tmp, *(p for p in tmp.rglob("*") if p.is_dir())]:
-            _fsync_dir(folder)
+            atomic.fsync_dir(folder)
         final = root / name
         if final.exists():  # a complete but orphaned save (killed before its pointer moved): same step
             _remove(final)
         os.rename(tmp, final)
-        _fsync_dir(root)
+        atomic.fsync_dir(root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -273,17 +275,7 @@ def _read_pointer(root: Path) -> Path | None:
 
 
 def _write_pointer(root: Path, name: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{POINTER}-", dir=root)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(name + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, root / POINTER)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(root)
+    atomic.write_text(root / POINTER, name + "\n")
 
 
 def _hash(path: Path, sync: bool = False) -> str:
@@ -295,11 +287,3 @@ def _hash(path: Path, sync: bool = False) -> str:
         if sync:
             os.fsync(f.fileno())
     return digest.hexdigest()
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

@@ -15,7 +15,6 @@ import json
 import multiprocessing
 import os
 import statistics
-import tempfile
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -24,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from dmm_rl import checkpoint
+from dmm_rl import atomic, checkpoint
 from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, TrainResult, train
 
 
@@ -184,26 +183,14 @@ def write_outputs(results: Sequence[TrainResult], out_dir: str | os.PathLike, ti
         "json": out / "results.json",
         "png": out / "curves.png",
     }
-    atomic_write_text(paths["runs"], buf.getvalue())
-    atomic_write_text(paths["summary"], format_table(summary) + "\n\n" + format_table(runs) + "\n")
-    atomic_write_text(
+    atomic.write_text(paths["runs"], buf.getvalue())
+    atomic.write_text(paths["summary"], format_table(summary) + "\n\n" + format_table(runs) + "\n")
+    atomic.write_text(
         paths["json"],
         json.dumps({"title": title, "summary": summary, "runs": [r.to_dict() for r in results]}, indent=1),
     )
     plot_curves(results, paths["png"], title)
     return paths
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Writes ``text`` to a temp file beside ``path``, then renames it over ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _curve(points: Sequence[tuple[int, float]], grid: np.ndarray, smooth: int) -> np.ndarray:
@@ -256,8 +243,6 @@ def plot_curves(results: Sequence[TrainResult], path: Path, title: str) -> None:
     axes[0].legend()
     fig.suptitle(title)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=110)
+    with atomic.atomic_open(path) as f:
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dmm_rl import atomic
 from dmm_rl import penalty as kernels
 
 FORMAT_VERSION = 1
@@ -339,7 +339,7 @@ class FailureMemory(nn.Module):
             "states": self.states[order].cpu().clone(),
             "actions": self.actions[order].cpu().clone(),
         }
-        atomic_torch_save(payload, path)
+        atomic.torch_save(payload, path)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, **kwargs) -> FailureMemory:
@@ -477,18 +477,3 @@ def _as_scale(scale, state_dim: int, dtype: torch.dtype) -> torch.Tensor:
     if not torch.isfinite(scale).all() or (scale <= 0).any():
         raise ValueError(f"FailureMemory: state_scale must be finite and > 0, got {scale.tolist()}.")
     return scale
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """``torch.save`` to a temp file beside ``path``, fsync, then ``os.replace``: never half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -13,17 +13,14 @@ bounded by the kernel's chunk sizes (8 MB of exponents, the ``[B, n_blocks]`` bo
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from dmm_rl import FailureMemory
+from dmm_rl import FailureMemory, atomic
 
 
 def make_memory(n: int, state_dim: int, aggregate: str, mode: str, dtype: torch.dtype, seed: int = 0):
@@ -73,19 +70,6 @@ def bench_one(n: int, dim: int, aggregate: str, batch: int) -> dict:
     }
 
 
-def write_json(obj: dict, path: Path) -> None:
-    """Temp file beside ``path``, then ``os.replace``: never half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N <= 1e5 and D = 6 only")
@@ -122,7 +106,7 @@ def main() -> None:
         "machine": platform.processor() or platform.machine(),
         "index_memory": "bytes of the index's tensors (TileIndex.nbytes); per-call temporaries not counted",
     }
-    write_json({"meta": meta, "rows": rows}, args.out)
+    atomic.write_json(args.out, {"meta": meta, "rows": rows})
     print(f"wrote {args.out}")
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import tempfile
 import time
@@ -22,8 +21,8 @@ from pathlib import Path
 import torch
 from cartpole import AGENTS  # recipes/ is on sys.path when run as a script
 
-from dmm_rl import FailureMemory
-from dmm_rl.compare import atomic_write_text, format_table
+from dmm_rl import FailureMemory, atomic
+from dmm_rl.compare import format_table
 from dmm_rl.dqn import DQNConfig, train
 
 
@@ -121,7 +120,7 @@ def main() -> None:
     print(format_table(rows))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps({"frames": args.frames, "rounds": args.rounds, "rows": rows}, indent=1))
+    atomic.write_json(out, {"frames": args.frames, "rounds": args.rounds, "rows": rows})
     print("wrote", out)
 
 
