@@ -1,7 +1,7 @@
 """Env steps per second of dmm_rl's environments, native (batched TorchRL) and through TorchRL's GymEnv.
 
     python recipes/bench_envs.py                  # all cases, one thread; table + results/bench/envs.json
-    python recipes/bench_envs.py --cases shower --min-time 0.2
+    python recipes/bench_envs.py --cases shower peg --min-time 0.2
 
 Each mode times one way of stepping an env, counting env steps (calls x sub-envs):
 
@@ -20,12 +20,9 @@ batch sizes to time (a gymnasium id wrapped in ``GymEnv`` is unbatched: batch si
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -37,6 +34,8 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, GymEnv
 
 import envs  # noqa: F401  (registers the gymnasium ids)
+from dmm_rl import atomic
+from envs.peg_insertion import PegInsertionEnv
 from envs.shower import ShowerEnv
 
 MODES = ("_step", "step", "step_and_maybe_reset", "rollout")
@@ -62,8 +61,10 @@ CASES: list[BenchCase] = [
         modes=("_step", "step"),
     ),
     BenchCase("shower-gym", lambda b: GymEnv("dmm_rl/Shower-v0"), (1,)),  # ShowerGymEnv through GymEnv
-    # the peg-insertion env goes here, e.g.
-    # BenchCase("peg", lambda b: PegInsertionEnv(batch_size=[b]), (1, 64, 4096)),
+    # Peg insertion: one unbatched MuJoCo env, one env step = one agent action (a whole wrist motion, tens of
+    # physics substeps). Only the modes that reset: stepping a fixed tensordict reaches the episode's end
+    # (insertion or 30 actions), after which the env refuses to step.
+    BenchCase("peg", lambda b: PegInsertionEnv(), (1,), modes=("step_and_maybe_reset", "rollout")),
 ]
 
 
@@ -133,18 +134,6 @@ def bench_case(case: BenchCase, *, min_time: float, repeats: int, rollout_steps:
     return rows
 
 
-def _write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def _print_table(rows: Sequence[dict]) -> None:
     header = f"{'env':<22}{'batch':>7}  {'mode':<22}{'env steps/s':>14}{'us/call':>12}"
     print(header)
@@ -190,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         },
         "results": rows,
     }
-    _write_json_atomic(args.out, payload)
+    atomic.write_json(args.out, payload)
     print(f"wrote {args.out}")
     return payload
 
