@@ -12,6 +12,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import multiprocessing
 import os
 import statistics
@@ -147,6 +148,7 @@ def summary_rows(results: Sequence[TrainResult]) -> list[dict]:
                 "runs": len(runs),
                 "solved": sum(r.frames_to_solve is not None for r in runs),
                 "median_frames_to_solve": None if median == float("inf") else int(median),
+                "mean_frames_to_solve_ci95": _mean_ci(solve),
                 "test_mean": round(statistics.fmean(test_means), 1) if test_means else None,
                 "test_mean_sd": round(statistics.stdev(test_means), 1) if len(test_means) > 1 else None,
                 "failures_mean": round(statistics.fmean(r.failures for r in runs), 1),
@@ -154,6 +156,25 @@ def summary_rows(results: Sequence[TrainResult]) -> list[dict]:
             }
         )
     return rows
+
+
+def bootstrap_ci(
+    values: Sequence[float], level: float = 0.95, resamples: int = 10_000
+) -> tuple[float, float]:
+    """A percentile-bootstrap confidence interval of the mean of ``values`` (seeded, so tables reproduce)."""
+    data = np.asarray(values, dtype=float)
+    means = np.random.default_rng(0).choice(data, size=(resamples, len(data))).mean(1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(low), float(high)
+
+
+def _mean_ci(solve: Sequence[float]) -> str | None:
+    """ "mean (low-high)" of the frames to solve when every run solved; None otherwise (a censored run has no
+    frame count to average: the "solved" column says how many did)."""
+    if not solve or any(math.isinf(v) for v in solve):
+        return None
+    low, high = bootstrap_ci(solve)
+    return f"{statistics.fmean(solve):.0f} ({low:.0f}-{high:.0f})"
 
 
 def format_table(rows: Sequence[dict]) -> str:
@@ -246,3 +267,30 @@ def plot_curves(results: Sequence[TrainResult], path: Path, title: str) -> None:
     with atomic.atomic_open(path) as f:
         fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
+
+
+def load_results(path: str | os.PathLike) -> tuple[list[TrainResult], str]:
+    """The runs and title of a ``results.json`` written by :func:`write_outputs`."""
+    payload = json.loads(Path(path).read_text())
+    pairs = ("eval_history", "train_episodes")
+    runs = [
+        TrainResult(**{k: [tuple(p) for p in v] if k in pairs else v for k, v in r.items()})
+        for r in payload["runs"]
+    ]
+    return runs, payload["title"]
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m dmm_rl.compare RESULTS.json [--out DIR]``: the tables and figure again from saved runs."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("results", help="a results.json written by a recipe")
+    parser.add_argument("--out", help="folder for the outputs (default: the results.json's folder)")
+    args = parser.parse_args(argv)
+    results, title = load_results(args.results)
+    paths = write_outputs(results, args.out or Path(args.results).parent, title)
+    print(format_table(summary_rows(results)))
+    print("wrote", ", ".join(str(p) for p in paths.values()))
+
+
+if __name__ == "__main__":
+    main()
