@@ -90,6 +90,28 @@ def run_comparison(
     return sorted(results, key=lambda r: (order[r.agent], r.seed))
 
 
+def recipe_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argparse.ArgumentParser:
+    """The options every recipe shares: ``--agent``, ``--seeds``, ``--frames``, ``--workers``, ``--out`` and
+    the checkpoint options; a recipe adds its own."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--agent", nargs="+", default=["dqn", "dmm"], choices=list(agents))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=frames, help="env steps per run at most")
+    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument("--out", default=out)
+    add_checkpoint_arguments(parser)
+    return parser
+
+
+def report(results: Sequence[TrainResult], out: str | os.PathLike, title: str) -> dict[str, Path]:
+    """Prints the summary and per-run tables and writes the outputs (:func:`write_outputs`)."""
+    print(format_table(summary_rows(results)), "\n")
+    print(format_table(run_rows(results)))
+    paths = write_outputs(results, out, title)
+    print("\nwrote", ", ".join(str(p) for p in paths.values()))
+    return paths
+
+
 def add_checkpoint_arguments(parser: argparse.ArgumentParser) -> None:
     """The checkpoint options every recipe takes: ``--checkpoint-every N`` and ``--resume DIR``."""
     parser.add_argument(

@@ -11,16 +11,11 @@ goes on, to the same result, when the same command is run again with
 
 from __future__ import annotations
 
-import argparse
-
 from dmm_rl.compare import (
-    add_checkpoint_arguments,
     checkpoint_options,
-    format_table,
+    recipe_parser,
+    report,
     run_comparison,
-    run_rows,
-    summary_rows,
-    write_outputs,
 )
 from dmm_rl.dqn import DMMConfig, DQNConfig
 
@@ -39,17 +34,7 @@ AGENTS: dict[str, DMMConfig | None] = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--agent", nargs="+", default=["dqn", "dmm"], choices=list(AGENTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--frames", type=int, default=30_000, help="env steps per run at most")
-    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
-    parser.add_argument("--out", default="results/cartpole")
-    add_checkpoint_arguments(parser)
-    args = parser.parse_args()
-
+    args = recipe_parser(__doc__, AGENTS, frames=30_000, out="results/cartpole").parse_args()
     base = DQNConfig(
         env_id="CartPole-v1",
         max_frames=args.frames,
@@ -60,10 +45,7 @@ def main() -> None:
     results = run_comparison(
         base, agents, args.seeds, workers=args.workers, **checkpoint_options(args, args.out)
     )
-    print(format_table(summary_rows(results)), "\n")
-    print(format_table(run_rows(results)))
-    paths = write_outputs(results, args.out, f"CartPole-v1, {args.frames} frames, seeds {args.seeds}")
-    print("\nwrote", ", ".join(str(p) for p in paths.values()))
+    report(results, args.out, f"CartPole-v1, {args.frames} frames, seeds {args.seeds}")
 
 
 if __name__ == "__main__":

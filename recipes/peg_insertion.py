@@ -23,7 +23,6 @@ success rate per training episode, the paper's Figs. 9-10) under ``--out``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import statistics
@@ -35,14 +34,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
+from dmm_rl import atomic
 from dmm_rl.compare import (
-    add_checkpoint_arguments,
     checkpoint_options,
     format_table,
+    recipe_parser,
+    report,
     run_comparison,
-    run_rows,
-    summary_rows,
-    write_outputs,
 )
 from dmm_rl.dqn import DMMConfig, DQNConfig, TrainResult
 from envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt
@@ -84,10 +82,22 @@ def make_env(env_class: type[PegInsertionEnv]) -> TransformedEnv:
 # steps (~25 episodes) before learning, epsilon to 0.05 over 2000 steps (~100 episodes); a greedy evaluation
 # of every start every 1000 steps.
 BASE = DQNConfig(
-    hidden=(64, 64), lr=1e-3, batch_size=64, buffer_size=100_000, learning_starts=500, gamma=0.95,
-    frames_per_batch=16, updates_per_batch=8, target_update_every=100,
-    eps_init=1.0, eps_end=0.05, eps_decay_frames=2000,
-    eval_every=1000, eval_episodes=len(STARTS), test_episodes=len(STARTS), target_return=TARGET,
+    hidden=(64, 64),
+    lr=1e-3,
+    batch_size=64,
+    buffer_size=100_000,
+    learning_starts=500,
+    gamma=0.95,
+    frames_per_batch=16,
+    updates_per_batch=8,
+    target_update_every=100,
+    eps_init=1.0,
+    eps_end=0.05,
+    eps_decay_frames=2000,
+    eval_every=1000,
+    eval_episodes=len(STARTS),
+    test_episodes=len(STARTS),
+    target_return=TARGET,
 )
 
 AGENTS: dict[str, DMMConfig | None] = {
@@ -111,7 +121,10 @@ def episode_row(r: TrainResult) -> dict:
     first, last = slice(0, PAPER_EPISODES), slice(-PAPER_EPISODES, None)
     solved_at = sum(f <= r.frames_to_solve for f, _ in r.train_episodes) if r.frames_to_solve else None
     return {
-        "agent": r.agent, "seed": r.seed, "episodes": len(scores), "episodes_to_solve": solved_at,
+        "agent": r.agent,
+        "seed": r.seed,
+        "episodes": len(scores),
+        "episodes_to_solve": solved_at,
         "success_first175": round(float(success[first].mean()), 3),
         "score_first175": round(float(scores[first].mean()), 3),
         "success_last175": round(float(success[last].mean()), 3),
@@ -148,8 +161,11 @@ def plot_episodes(results: list[TrainResult], path: str, title: str, window: int
         runs = [np.array([ret for _, ret in r.train_episodes]) for r in results if r.agent == agent]
         n = max(len(s) for s in runs)
         for ax, transform in ((axes[0], lambda s: s), (axes[1], lambda s: (s > 0).astype(float))):
-            smooth = [np.convolve(transform(s), np.ones(window))[: len(s)] / np.minimum(
-                np.arange(1, len(s) + 1), window) for s in runs]
+            smooth = [
+                np.convolve(transform(s), np.ones(window))[: len(s)]
+                / np.minimum(np.arange(1, len(s) + 1), window)
+                for s in runs
+            ]
             curves = np.stack([np.pad(c, (0, n - len(c)), constant_values=np.nan) for c in smooth])
             mean, sd = np.nanmean(curves, 0), np.nanstd(curves, 0)
             ax.plot(np.arange(1, n + 1), mean, color=color, label=f"{agent} ({len(runs)} seeds)")
@@ -166,40 +182,38 @@ def plot_episodes(results: list[TrainResult], path: str, title: str, window: int
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--agent", nargs="+", default=["dqn", "dmm"], choices=list(AGENTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--frames", type=int, default=20_000, help="env steps per run at most")
-    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser = recipe_parser(__doc__, AGENTS, frames=20_000, out="results/peg_insertion")
     parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
-    parser.add_argument("--out", default="results/peg_insertion")
-    add_checkpoint_arguments(parser)
     args = parser.parse_args()
 
     target = None if args.no_stop else TARGET
-    base = dataclasses.replace(BASE, max_frames=args.frames, target_return=target, log_dir=f"{args.out}/logs",
-                               checkpoint_every=args.checkpoint_every)
+    base = dataclasses.replace(
+        BASE,
+        max_frames=args.frames,
+        target_return=target,
+        log_dir=f"{args.out}/logs",
+        checkpoint_every=args.checkpoint_every,
+    )
     agents = {a: AGENTS[a] for a in args.agent}
     train_env, eval_env = (functools.partial(make_env, c) for c in (PegInsertionEnv, FixedStartPeg))
-    results = run_comparison(base, agents, args.seeds, train_env, args.workers, eval_env,
-                             **checkpoint_options(args, args.out))
+    results = run_comparison(
+        base, agents, args.seeds, train_env, args.workers, eval_env, **checkpoint_options(args, args.out)
+    )
     if args.no_stop:  # the first greedy evaluation with every start inserted, where target_return stops
         for r in results:
             r.frames_to_solve = next((f for f, v in r.eval_history if v >= TARGET), None)
     rows = [episode_row(r) for r in results]
     for r, row in zip(results, rows):
         r.failures = row["blocked"]  # blocked pushes, not insertions (see the module docstring)
-    tables = [format_table(t) for t in (summary_rows(results), run_rows(results), mean_rows(rows), rows)]
-    print("\n\n".join(tables))
     stop = "no stop" if args.no_stop else "stop when solved"
     title = f"Peg insertion, {args.frames} frames ({stop}), seeds {args.seeds}"
-    paths = write_outputs(results, args.out, title)
-    with open(paths["summary"], "a") as f:  # the episode tables below the standard ones
-        f.write("\n" + "\n\n".join(tables[2:]) + "\n")
+    paths = report(results, args.out, title)
+    episode_tables = "\n\n".join(format_table(t) for t in (mean_rows(rows), rows))
+    print("\n" + episode_tables)
+    summary = paths["summary"].read_text() + "\n" + episode_tables + "\n"  # below the standard tables
+    atomic.write_text(paths["summary"], summary)
     plot_episodes(results, f"{args.out}/episodes.png", title)
-    print("\nwrote", ", ".join(str(p) for p in paths.values()), f"{args.out}/episodes.png")
+    print("wrote", f"{args.out}/episodes.png")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ state. Prints the tables; writes runs.csv, summary.md, results.json and curves.p
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import math
@@ -27,13 +26,10 @@ from tensordict import TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
 from dmm_rl.compare import (
-    add_checkpoint_arguments,
     checkpoint_options,
-    format_table,
+    recipe_parser,
+    report,
     run_comparison,
-    run_rows,
-    summary_rows,
-    write_outputs,
 )
 from dmm_rl.dqn import DMMConfig, DQNConfig
 from envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
@@ -88,16 +84,27 @@ def make_env(env_class: type[ShowerEnv], loc: float, scale: float) -> Transforme
     return TransformedEnv(env_class(), norm)
 
 
-
 # The same settings for both agents, sized for a 60-step task with a 1-D state: a small net; gamma 0.9
 # (a horizon of ~10 steps: the band is at most 3 steps from any start); SB3's 1 gradient step per 4 env
 # steps; 200 random steps (3 episodes) before learning, epsilon to 0.02 over 2000 steps; a greedy evaluation
 # every 50 steps, one rollout (it is deterministic).
 BASE = DQNConfig(
-    hidden=(64, 64), lr=1e-3, batch_size=64, buffer_size=50_000, learning_starts=200, gamma=0.9,
-    frames_per_batch=20, updates_per_batch=5, target_update_every=100,
-    eps_init=1.0, eps_end=0.02, eps_decay_frames=2000,
-    eval_every=50, eval_episodes=1, test_episodes=1, target_return=TARGET,
+    hidden=(64, 64),
+    lr=1e-3,
+    batch_size=64,
+    buffer_size=50_000,
+    learning_starts=200,
+    gamma=0.9,
+    frames_per_batch=20,
+    updates_per_batch=5,
+    target_update_every=100,
+    eps_init=1.0,
+    eps_end=0.02,
+    eps_decay_frames=2000,
+    eval_every=50,
+    eval_episodes=1,
+    test_episodes=1,
+    target_return=TARGET,
 )
 
 AGENTS: dict[str, DMMConfig | None] = {
@@ -112,37 +119,31 @@ AGENTS: dict[str, DMMConfig | None] = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--agent", nargs="+", default=["dqn", "dmm"], choices=list(AGENTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--frames", type=int, default=15_000, help="env steps per run at most")
-    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser = recipe_parser(__doc__, AGENTS, frames=15_000, out="results/shower")
     parser.add_argument("--raw-obs", action="store_true", help="feed the temperature in degrees")
     parser.add_argument("--no-stop", action="store_true", help="train every frame; solved = stays at max")
-    parser.add_argument("--out", default="results/shower")
-    add_checkpoint_arguments(parser)
     args = parser.parse_args()
 
     loc, scale = (0.0, 1.0) if args.raw_obs else (PARAMS.start_temperature, float(PARAMS.start_offset))
     # DMM's distances in degrees whatever the observation: its state_scale undoes the observation's scale
     agents = {a: AGENTS[a] and dataclasses.replace(AGENTS[a], state_scale=(1 / scale,)) for a in args.agent}
     target = None if args.no_stop else TARGET
-    base = dataclasses.replace(BASE, max_frames=args.frames, target_return=target, log_dir=f"{args.out}/logs",
-                               checkpoint_every=args.checkpoint_every)
+    base = dataclasses.replace(
+        BASE,
+        max_frames=args.frames,
+        target_return=target,
+        log_dir=f"{args.out}/logs",
+        checkpoint_every=args.checkpoint_every,
+    )
     train_env, eval_env = (functools.partial(make_env, c, loc, scale) for c in (ShowerEnv, EveryStartShower))
-    results = run_comparison(base, agents, args.seeds, train_env, args.workers, eval_env,
-                             **checkpoint_options(args, args.out))
+    results = run_comparison(
+        base, agents, args.seeds, train_env, args.workers, eval_env, **checkpoint_options(args, args.out)
+    )
     for r in results:  # the shower never terminates: count the failed (reward -1) steps of training instead
         r.failures = int(sum(PARAMS.episode_len - ret for _, ret in r.train_episodes) // 2)
         r.frames_to_solve = stays_at_max_from(r.eval_history) if args.no_stop else r.frames_to_solve
-    print(format_table(summary_rows(results)), "\n")
-    print(format_table(run_rows(results)))
     obs, stop = "T" if args.raw_obs else "(T-38)/3", "no stop" if args.no_stop else "stop at max"
-    title = f"Shower, obs {obs}, {args.frames} frames ({stop}), seeds {args.seeds}"
-    paths = write_outputs(results, args.out, title)
-    print("\nwrote", ", ".join(str(p) for p in paths.values()))
+    report(results, args.out, f"Shower, obs {obs}, {args.frames} frames ({stop}), seeds {args.seeds}")
 
 
 if __name__ == "__main__":
