@@ -286,3 +286,30 @@ def test_bad_actions_raise_clear_errors(dm_env):
     with pytest.raises(ValueError, match="one-hot"):
         env.step(td)
     assert one_hot_to_index(torch.tensor([0, 0, 0, 1, 0], dtype=torch.bool)) == 3
+
+
+def test_env_state_round_trip_continues_identically():
+    """A checkpointed env (dmm_rl.checkpoint uses env_state) continues exactly as the original."""
+    env = PegInsertionEnv()
+    env.set_seed(0)
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(td.set("action", env.action_spec.rand()))["next"].clone()
+    saved = env.env_state()
+    g = torch.Generator().manual_seed(1)
+    actions = [torch.nn.functional.one_hot(torch.randint(5, (1,), generator=g)[0], 5) for _ in range(5)]
+
+    def continue_from(e, start):
+        out, t = [], start.clone()
+        for a in actions:
+            nxt = e.step(t.set("action", a))["next"]
+            out.append(nxt["observation"].clone())
+            if nxt["done"].item():
+                break
+            t = nxt.clone()
+        return torch.stack(out)
+
+    first = continue_from(env, td)
+    other = PegInsertionEnv()
+    other.load_env_state(saved)
+    assert torch.equal(continue_from(other, td), first)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -88,6 +90,15 @@ class PegInsertionEnv(EnvBase):
         out = self._output(timestep.observation, task.success, task.truncated)
         out["reward"] = torch.from_numpy(np.array([timestep.reward], dtype=np.float32))
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def env_state(self) -> dict[str, bytes]:
+        """The whole simulation (MuJoCo data, task state and its RNG) as bytes, for checkpoints
+        (dmm_rl.checkpoint); a pickle of the dm_control Environment, exact and about 12 MB."""
+        return {"dm_env": pickle.dumps(self._env)}
+
+    def load_env_state(self, state: dict[str, bytes]) -> None:
+        """Restores :meth:`env_state`."""
+        self._env = pickle.loads(state["dm_env"])
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed the task's start-state generator (start hole, start angle, optional hole yaw)."""
