@@ -106,15 +106,7 @@ def _polygon_hole(
             boxes.append(("upper", inradius + chamfer, outer, -chamfer / 2, chamfer / 2, half_length))
         for part, r_in, r_out, zc, hz, hw in boxes:
             rc = (r_in + r_out) / 2
-            ET.SubElement(
-                body,
-                "geom",
-                name=f"{name}_{part}_{k}",
-                attrib={"class": "plate"},
-                pos=f"{rc * c:.6f} {rc * s:.6f} {zc:.6f}",
-                quat=" ".join(f"{q:.8f}" for q in quat_z),
-                size=f"{(r_out - r_in) / 2:.6f} {hw:.6f} {hz:.6f}",
-            )
+            _plate_box(body, f"{name}_{part}_{k}", (rc * c, rc * s, zc), ((r_out - r_in) / 2, hw, hz), quat_z)
         if chamfer == 0:
             continue
         # Chamfer box: its inner face is the 45-degree slope from (inradius, -chamfer) up to 0.1 mm below the
@@ -128,15 +120,8 @@ def _polygon_hole(
         q45 = (math.cos(math.pi / 8), 0.0, -math.sin(math.pi / 8), 0.0)  # -45 deg about the tangent (local y)
         quat = _quat_mul(quat_z, q45)
         chamfer_length = (inradius + chamfer) * math.tan(math.pi / sides)
-        ET.SubElement(
-            body,
-            "geom",
-            name=f"{name}_chamfer_{k}",
-            attrib={"class": "plate"},
-            pos=f"{rc * c:.6f} {rc * s:.6f} {zc:.6f}",
-            quat=" ".join(f"{q:.8f}" for q in quat),
-            size=f"{slope / 2:.6f} {chamfer_length:.6f} {thickness / 2:.6f}",
-        )
+        size = (slope / 2, chamfer_length, thickness / 2)
+        _plate_box(body, f"{name}_chamfer_{k}", (rc * c, rc * s, zc), size, quat)
 
 
 def _vertex_fillers(body: ET.Element, name: str, sides: int, first_normal_deg: float, start: float) -> None:
@@ -146,15 +131,24 @@ def _vertex_fillers(body: ET.Element, name: str, sides: int, first_normal_deg: f
     for k in range(sides):
         phi = math.radians(first_normal_deg + 360.0 * (k + 0.5) / sides)  # a vertex lies between two normals
         rc = start + depth
-        ET.SubElement(
-            body,
-            "geom",
-            name=f"{name}_vertex_{k}",
-            attrib={"class": "plate"},
-            pos=f"{rc * math.cos(phi):.6f} {rc * math.sin(phi):.6f} {-PLATE_THICKNESS / 2:.6f}",
-            quat=f"{math.cos(phi / 2):.8f} 0 0 {math.sin(phi / 2):.8f}",
-            size=f"{depth:.6f} {half_w:.6f} {PLATE_THICKNESS / 2:.6f}",
-        )
+        pos = (rc * math.cos(phi), rc * math.sin(phi), -PLATE_THICKNESS / 2)
+        quat = (math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2))
+        _plate_box(body, f"{name}_vertex_{k}", pos, (depth, half_w, PLATE_THICKNESS / 2), quat)
+
+
+def _plate_box(
+    body: ET.Element,
+    name: str,
+    pos: tuple[float, float, float],
+    size: tuple[float, float, float],
+    quat: tuple[float, ...] | None = None,
+) -> None:
+    """One convex box of the plate (class "plate"): centre and half-sizes in metres, quat (w, x, y, z)."""
+    attrib = {"class": "plate", "name": name, "pos": " ".join(f"{v:.6f}" for v in pos)}
+    if quat is not None:
+        attrib["quat"] = " ".join(f"{q:.8f}" for q in quat)
+    attrib["size"] = " ".join(f"{v:.6f}" for v in size)
+    ET.SubElement(body, "geom", attrib=attrib)
 
 
 def _quat_mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
@@ -184,14 +178,7 @@ def _frame(body: ET.Element, name: str) -> None:
         (0, -mid, _FRAME_INNER, half_w),
     ] + [(sx * corner_mid, sy * corner_mid, corner_half, corner_half) for sx in (-1, 1) for sy in (-1, 1)]
     for k, (x, y, sx, sy) in enumerate(boxes):
-        ET.SubElement(
-            body,
-            "geom",
-            name=f"{name}_frame_{k}",
-            attrib={"class": "plate"},
-            pos=f"{x:.6f} {y:.6f} {z:.6f}",
-            size=f"{sx:.6f} {sy:.6f} {hz:.6f}",
-        )
+        _plate_box(body, f"{name}_frame_{k}", (x, y, z), (sx, sy, hz))
 
 
 def get_model_and_assets(clearance: float = 0.0005, chamfer: float = 0.0015) -> tuple[bytes, dict]:
