@@ -280,7 +280,8 @@ class ShowerEnv(EnvBase):
     Args:
         batch_size: number (shape) of sub-envs. Default ``()``: a single env.
         device: where the state and outputs live. Default CPU.
-        start_temperature, start_offset, step_sizes, band, episode_len, noise, terminate_outside: the rules,
+        **rules: the rules (start_temperature, start_offset, step_sizes, band, episode_len, noise,
+            terminate_outside),
             see :class:`ShowerParams` (same defaults).
         categorical_action_encoding: if True the action is an int64 index of shape ``[*batch_size]``
             (a ``Categorical`` spec) instead of a one-hot. Default False.
@@ -310,25 +311,11 @@ class ShowerEnv(EnvBase):
         batch_size: Sequence[int] | torch.Size | int = (),
         device: torch.device | str | None = None,
         *,
-        start_temperature: float = 38.0,
-        start_offset: int = 3,
-        step_sizes: Sequence[float] = (-1.0, 0.0, 1.0),
-        band: tuple[float, float] = (37.0, 39.0),
-        episode_len: int = 60,
-        noise: int = 0,
-        terminate_outside: tuple[float, float] | None = None,
         categorical_action_encoding: bool = False,
         validate_actions: bool = True,
+        **rules: Any,
     ) -> None:
-        params = ShowerParams(
-            start_temperature=start_temperature,
-            start_offset=start_offset,
-            step_sizes=tuple(step_sizes),
-            band=band,
-            episode_len=episode_len,
-            noise=noise,
-            terminate_outside=terminate_outside,
-        )
+        params = ShowerParams(**rules)
         if isinstance(batch_size, int):
             batch_size = (batch_size,)
         batch_size = torch.Size(batch_size)
@@ -515,7 +502,8 @@ class ShowerGymEnv(gymnasium.Env):
     ``reset(options={"temperature": t})`` sets the start temperature instead of drawing it.
 
     Args:
-        start_temperature, start_offset, step_sizes, band, episode_len, noise, terminate_outside: the rules,
+        **rules: the rules (start_temperature, start_offset, step_sizes, band, episode_len, noise,
+            terminate_outside),
             see :class:`ShowerParams` (same defaults).
         render_mode: only None is supported (nothing to render).
 
@@ -533,27 +521,13 @@ class ShowerGymEnv(gymnasium.Env):
     def __init__(
         self,
         *,
-        start_temperature: float = 38.0,
-        start_offset: int = 3,
-        step_sizes: Sequence[float] = (-1.0, 0.0, 1.0),
-        band: tuple[float, float] = (37.0, 39.0),
-        episode_len: int = 60,
-        noise: int = 0,
-        terminate_outside: tuple[float, float] | None = None,
         render_mode: str | None = None,
+        **rules: Any,
     ) -> None:
         if render_mode is not None:
             raise ValueError(f"ShowerGymEnv has no render modes, got render_mode={render_mode!r}.")
         self.render_mode = None
-        self.params = ShowerParams(
-            start_temperature=start_temperature,
-            start_offset=start_offset,
-            step_sizes=tuple(step_sizes),
-            band=band,
-            episode_len=episode_len,
-            noise=noise,
-            terminate_outside=terminate_outside,
-        )
+        self.params = ShowerParams(**rules)
         low, high = self.params.observation_bounds
         self.observation_space = gymnasium.spaces.Box(low, high, shape=(1,), dtype=np.float32)
         self.action_space = gymnasium.spaces.Discrete(self.params.num_actions)
