@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from dmm_rl import atomic, checkpoint
+from dmm_rl import atomic, checkpoint, stats
 from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, TrainResult, train
 from dmm_rl.evidence import Protocol, evidence_rows, measure_rows, plot_evidence
 
@@ -299,22 +299,12 @@ def summary_rows(results: Sequence[TrainResult]) -> list[dict]:
     return rows
 
 
-def bootstrap_ci(
-    values: Sequence[float], level: float = 0.95, resamples: int = 10_000
-) -> tuple[float, float]:
-    """A percentile-bootstrap confidence interval of the mean of ``values`` (seeded, so tables reproduce)."""
-    data = np.asarray(values, dtype=float)
-    means = np.random.default_rng(0).choice(data, size=(resamples, len(data))).mean(1)
-    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(low), float(high)
-
-
 def _mean_ci(solve: Sequence[float]) -> str | None:
     """ "mean (low-high)" of the frames to solve when every run solved; None otherwise (a censored run has no
     frame count to average: the "solved" column says how many did)."""
     if not solve or any(math.isinf(v) for v in solve):
         return None
-    low, high = bootstrap_ci(solve)
+    low, high = stats.bootstrap_ci(solve, "mean")
     return f"{statistics.fmean(solve):.0f} ({low:.0f}-{high:.0f})"
 
 
@@ -373,17 +363,17 @@ def write_outputs(
 
 
 def _curve(points: Sequence[tuple[int, float]], grid: np.ndarray, smooth: int) -> np.ndarray:
-    """A run's (frames, value) points as a step function on ``grid``; NaN before the first and after the last
-    point (a run that stopped at its target has no data past it)."""
+    """A run's (frames, value) points, smoothed by a trailing moving average over ``smooth`` points, as a
+    step function on ``grid``; NaN before the first and after the last point (a run that stopped at its
+    target has no data past it)."""
     if not points:
         return np.full(len(grid), np.nan)
     frames, values = np.array(points, dtype=float).T
-    if smooth > 1:  # trailing moving average over `smooth` points
+    if smooth > 1:
         values = np.convolve(values, np.ones(smooth), "full")[: len(values)] / np.minimum(
             np.arange(1, len(values) + 1), smooth
         )
-    idx = np.searchsorted(frames, grid, side="right") - 1
-    curve = np.where(idx >= 0, values[np.clip(idx, 0, None)], np.nan)
+    curve = stats.step_curve(list(zip(frames, values)), grid, initial=np.nan)
     return np.where(grid > frames[-1], np.nan, curve)
 
 

@@ -127,25 +127,13 @@ def _band(curves: np.ndarray, resamples: int = 2000) -> tuple[np.ndarray, np.nda
     return curves.mean(0), low, high
 
 
-def _steps(points: Sequence[tuple[int, float]], grid: np.ndarray, initial: float = 0.0) -> np.ndarray:
-    """A (frames, value) list as a step function on ``grid`` (``initial`` before its first point)."""
-    if not points:
-        return np.full(len(grid), initial)
-    frames, values = np.array(points, dtype=float).T
-    idx = np.searchsorted(frames, grid, side="right") - 1
-    return np.where(idx >= 0, values[np.clip(idx, 0, None)], initial)
-
-
 def _failure_curve(
     run: TrainResult, grid: np.ndarray, episode_failures: Callable[[float], int]
 ) -> np.ndarray:
-    counts = [(frames, episode_failures(ret)) for frames, ret in run.train_episodes]
-    if not counts:
-        return np.zeros(len(grid))
-    frames, per_episode = np.array(counts, dtype=float).T
-    cumulative = np.cumsum(per_episode)
-    idx = np.searchsorted(frames, grid, side="right") - 1
-    return np.where(idx >= 0, cumulative[np.clip(idx, 0, None)], 0.0)
+    """The failures met in training up to each frame of ``grid``."""
+    frames = [frames for frames, _ in run.train_episodes]
+    cumulative = np.cumsum([episode_failures(ret) for _, ret in run.train_episodes])
+    return stats.step_curve(list(zip(frames, cumulative)), grid)
 
 
 def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str | Path, title: str) -> None:
@@ -169,7 +157,7 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
     for agent in agents:
         runs = [r for r in results if r.agent == agent]
         color = colors[agent]
-        mean, low, high = _band(np.stack([_steps(r.eval_history, grid) for r in runs]))
+        mean, low, high = _band(np.stack([stats.step_curve(r.eval_history, grid) for r in runs]))
         ax_eval.plot(grid, mean, color=color, label=f"{agent} ({len(runs)} seeds)")
         ax_eval.fill_between(grid, low, high, color=color, alpha=0.15)
         if protocol.episode_failures is not None:

@@ -33,6 +33,7 @@ __all__ = [
     "interval_estimate",
     "iqm",
     "probability_of_improvement",
+    "step_curve",
     "steps_to_solve",
     "steps_until_stays_solved",
 ]
@@ -354,6 +355,18 @@ def area_under_curve(
     area = float(np.sum(np.concatenate([[init], vals]) * (ends - starts)))
     mean = area / b
     return mean / norm if normalise_by is not None else mean
+
+
+def step_curve(points: Sequence[tuple[float, float]], grid: Values, initial: float = 0.0) -> np.ndarray:
+    """A ``(frames, value)`` list as the step function that :func:`area_under_curve` integrates, read at each
+    frame of ``grid``: a value holds from its frame until the next point's, ``initial`` before the first
+    (NaN is allowed, for "no data yet"). Runs evaluated at different frames become comparable on one grid."""
+    frames, vals = _points(points, "points")
+    g = _finite_1d(grid, "grid")
+    if not frames.size:
+        return np.full(g.shape, float(initial))
+    idx = np.searchsorted(frames, g, side="right") - 1
+    return np.where(idx >= 0, vals[np.clip(idx, 0, None)], float(initial))
 
 
 def counts_on_grid(frames: Values, grid: Values) -> np.ndarray:

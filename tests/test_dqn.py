@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from dmm_rl.compare import bootstrap_ci, load_results, run_comparison, summary_rows, write_outputs
+from dmm_rl.compare import load_results, run_comparison, summary_rows, write_outputs
 from dmm_rl.dqn import DMMConfig, DQNConfig, train
 
 SHORT = DQNConfig(
@@ -73,14 +73,6 @@ def test_comparison_in_worker_processes_writes_outputs(tmp_path):
     assert "| dqn |" in paths["summary"].read_text()
     loaded, title = load_results(paths["json"])  # python -m dmm_rl.compare rebuilds the same tables
     assert title == "test" and summary_rows(loaded) == rows
-
-
-def test_bootstrap_ci():
-    low, high = bootstrap_ci([10.0, 10.0, 10.0])
-    assert low == high == 10.0
-    low, high = bootstrap_ci([0.0, 10.0, 20.0, 30.0])
-    assert 0.0 < low < 15.0 < high < 30.0
-    assert bootstrap_ci([0.0, 10.0, 20.0, 30.0]) == (low, high)  # seeded: tables reproduce
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ from dmm_rl.stats import (
     interval_estimate,
     iqm,
     probability_of_improvement,
+    step_curve,
     steps_to_solve,
     steps_until_stays_solved,
 )
@@ -183,6 +184,15 @@ def test_area_under_curve():
     assert area_under_curve([(20, 20.0), (50, 30.0)], 100) == pytest.approx((20 * 30 + 30 * 50) / 100)
 
 
+def test_step_curve_is_the_curve_area_under_curve_integrates():
+    points = [(20, 20.0), (50, 30.0), (50, 35.0)]  # two episodes ending in the same batch: the last holds
+    assert step_curve(points, [0, 19, 20, 49, 50, 100]).tolist() == [0, 0, 20, 20, 35, 35]
+    assert np.isnan(step_curve(points, [10], initial=float("nan"))).all()
+    assert step_curve([], [0, 5], initial=2.0).tolist() == [2.0, 2.0]
+    grid = np.arange(100)  # its mean over the frames is area_under_curve's value
+    assert step_curve(points, grid).mean() == pytest.approx(area_under_curve(points, 100))
+
+
 def test_counts_on_grid():
     counts = counts_on_grid([30, 10, 10, 50], [0, 10, 20, 50, 100])
     assert counts.tolist() == [0, 2, 2, 4, 4]
@@ -222,6 +232,8 @@ def test_counts_on_grid():
         lambda: area_under_curve([(1, 2, 3)], 100),
         lambda: counts_on_grid([float("nan")], [1.0]),
         lambda: counts_on_grid([1.0], []),
+        lambda: step_curve([(10, 1.0), (5, 1.0)], [1.0]),
+        lambda: step_curve([(10, 1.0)], [float("inf")]),
     ],
 )
 def test_bad_input_is_a_value_error(call):
