@@ -1,0 +1,196 @@
+"""Where a training block's time goes: dmm_rl's TorchRL loop against SB3's, part by part.
+
+    python recipes/bench_overhead.py --repeats 5
+
+The training loop of ``recipes/bench_train.py`` is a sequence of blocks: 256 env steps, then 128 gradient
+steps (CartPole-v1, 256-256 MLP, batch 64). This script times each part on one thread, median of
+``--repeats``, interleaving the contenders per repeat so the comparison holds on a noisy machine:
+
+* an env step: raw gymnasium, TorchRL's ``GymEnv``, ``GymEnv`` + ``RewardSum`` (as dmm_rl trains), and
+  one frame of dmm_rl's ``Collector`` (env, transforms and the epsilon-greedy ``QValueActor`` policy);
+* one frame of SB3's ``collect_rollouts`` (its env step and policy);
+* a gradient step: TorchRL's ``DQNLoss`` with ``HardUpdate`` as dmm_rl runs it, the same update written in
+  plain torch on the same network and batch, and SB3's ``DQN.train`` per gradient step.
+
+Prints a table (ms per call, and per 256-step block) and writes JSON: the profile behind the README's
+"Training loop" paragraph, as a command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium
+import torch
+from torchrl.envs import GymEnv, RewardSum, TransformedEnv
+
+from dmm_rl import atomic
+from dmm_rl.compare import format_table
+from dmm_rl.dqn import DQNConfig, Trainer
+from dmm_rl.sb3_peer import sb3_kwargs
+
+STEPS, UPDATES = 256, 128  # one training block
+
+
+def per_call_ms(fn: Callable[[], object], calls: int) -> float:
+    start = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - start) / calls * 1e3
+
+
+def gymnasium_step() -> Callable[[], object]:
+    env = gymnasium.make("CartPole-v1")
+    env.reset(seed=0)
+
+    def step() -> None:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+
+    return step
+
+
+def torchrl_step(env) -> Callable[[], object]:
+    state = {"td": env.reset()}
+
+    def step() -> None:
+        td = state["td"].set("action", env.action_spec.rand())
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    return step
+
+
+def collector_frame(trainer: Trainer) -> Callable[[], object]:
+    """One frame of the trainer's collector (after its random frames), timed over whole batches."""
+    frames = iter(trainer.collector)
+    for _ in range(5):  # past the initial random frames
+        trainer.buffer.extend(next(frames).reshape(-1))
+    return lambda: trainer.buffer.extend(next(frames).reshape(-1))
+
+
+def dqnloss_update(trainer: Trainer) -> Callable[[], object]:
+    """dmm_rl's gradient step as :class:`dmm_rl.dqn.Trainer` runs it: minibatches split from one sampled
+    block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``."""
+    c, loss, optim = trainer.config, trainer.loss, trainer.optim
+    batches: list = []
+
+    def update() -> None:
+        if not batches:
+            batches.extend(trainer.buffer.sample().split(c.batch_size))
+        value = loss(batches.pop())["loss"]
+        optim.zero_grad(set_to_none=True)
+        value.backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), c.grad_clip)
+        optim.step()
+        trainer.target_updater.step()
+
+    return update
+
+
+def plain_torch_update(trainer: Trainer) -> Callable[[], object]:
+    """The same Huber DQN update in plain torch: the same MLP and stored frames as tensors, a minibatch of
+    random indices per update (as SB3 samples), a frozen copy of the net as target."""
+    c = trainer.config
+    net = copy.deepcopy(trainer.actor.module[0].module)  # the QValueActor's MLP
+    target = copy.deepcopy(net).requires_grad_(False)
+    optim = torch.optim.Adam(net.parameters(), lr=c.lr)
+    data = trainer.buffer[: len(trainer.buffer)]
+    obs, action = data["observation"], data["action"].argmax(-1, keepdim=True)
+    next_obs, reward = data["next", "observation"], data["next", "reward"]
+    alive = 1.0 - data["next", "terminated"].float()
+
+    def update() -> None:
+        i = torch.randint(len(obs), (c.batch_size,))
+        with torch.no_grad():
+            y = reward[i] + c.gamma * alive[i] * target(next_obs[i]).max(-1, keepdim=True).values
+        value = torch.nn.functional.smooth_l1_loss(net(obs[i]).gather(-1, action[i]), y)
+        optim.zero_grad(set_to_none=True)
+        value.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), c.grad_clip)
+        optim.step()
+
+    return update
+
+
+def sb3_parts(config: DQNConfig) -> tuple[Callable[[], object], Callable[[], object]]:
+    """SB3's DQN after ``learning_starts``: one frame of ``collect_rollouts`` and one gradient step."""
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.utils import TrainFreq, TrainFrequencyUnit
+
+    model = DQN("MlpPolicy", config.env_id, **sb3_kwargs(config))
+    model.learn(total_timesteps=config.learning_starts + 2 * STEPS)
+    callback = model._init_callback(None)
+    freq = TrainFreq(STEPS, TrainFrequencyUnit.STEP)
+
+    def frames() -> None:
+        model.collect_rollouts(model.env, callback, freq, model.replay_buffer, learning_starts=0)
+
+    def update() -> None:
+        model.train(gradient_steps=1, batch_size=config.batch_size)
+
+    return frames, update
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", default="results/bench/overhead.json")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    config = DQNConfig(
+        learning_starts=STEPS, eval_every=10**9, target_return=None, log_dir=None, progress=False
+    )
+    trainer = Trainer(config)
+    sb3_frames, sb3_update = sb3_parts(config)
+    # (name, part of the block, calls per repeat, what a call is, the timed callable)
+    parts = [
+        ("gymnasium CartPole step", "env step", STEPS, 1, gymnasium_step()),
+        ("TorchRL GymEnv step", "env step", STEPS, 1, torchrl_step(GymEnv("CartPole-v1"))),
+        (
+            "TorchRL GymEnv + RewardSum step",
+            "env step",
+            STEPS,
+            1,
+            torchrl_step(TransformedEnv(GymEnv("CartPole-v1"), RewardSum())),
+        ),
+        ("dmm_rl Collector frame (env + policy)", "collection", 1, STEPS, collector_frame(trainer)),
+        ("SB3 collect_rollouts frame", "collection", 1, STEPS, sb3_frames),
+        ("dmm_rl DQNLoss update", "update", UPDATES, 1, dqnloss_update(trainer)),
+        ("plain torch update, same net", "update", UPDATES, 1, plain_torch_update(trainer)),
+        ("SB3 DQN.train update", "update", UPDATES, 1, sb3_update),
+    ]
+    times: dict[str, list[float]] = {name: [] for name, *_ in parts}
+    for _ in range(args.repeats):
+        for name, _, calls, per_call, fn in parts:
+            times[name].append(per_call_ms(fn, calls) / per_call)
+    trainer.close()
+
+    rows = []
+    for name, part, *_ in parts:
+        ms = statistics.median(times[name])
+        per_block = STEPS if part != "update" else UPDATES
+        rows.append(
+            {
+                "part": part,
+                "what": name,
+                "ms_per_call": round(ms, 4),
+                "ms_per_block": round(ms * per_block, 1),
+            }
+        )
+    print(format_table(rows))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_json(out, {"repeats": args.repeats, "rows": rows})
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main()
