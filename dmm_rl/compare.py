@@ -475,10 +475,18 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--budget", type=int, help="with --task: env steps per run (default: the longest run)"
     )
     parser.add_argument("--seeds", type=int, nargs="+", help="keep only the runs of these seeds")
+    parser.add_argument("--agents", nargs="+", help="keep only the runs of these agents, in this order")
     args = parser.parse_args(argv)
     results, title = merge_results(args.results)
     if args.seeds is not None:
         results = [r for r in results if r.seed in args.seeds]
+    if args.agents is not None:
+        missing = sorted(set(args.agents) - {r.agent for r in results})
+        if missing:
+            parser.error(f"--agents: no runs of {missing} in {args.results}")
+        results = sorted(
+            (r for r in results if r.agent in args.agents), key=lambda r: args.agents.index(r.agent)
+        )
     protocol, title = load_protocol(args.results[0]), args.title or title
     if args.task is not None:
         from dmm_rl import experiments

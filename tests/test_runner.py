@@ -48,6 +48,12 @@ def test_local_sweep_writes_the_evidence(tmp_path):
     again = tmp_path / "again"
     compare.main([str(tmp_path / "results.json"), "--out", str(again)])
     assert json.loads((again / "results.json").read_text())["evidence"] == payload["evidence"]
+    # ... or only some of its agents and seeds
+    compare.main([str(tmp_path / "results.json"), "--out", str(again), "--agents", "dmm", "--seeds", "1"])
+    (only,) = json.loads((again / "results.json").read_text())["runs"]
+    assert (only["agent"], only["seed"]) == ("dmm", 1)
+    with pytest.raises(SystemExit):  # an agent that is not there is an error, not an empty table
+        compare.main([str(tmp_path / "results.json"), "--out", str(again), "--agents", "dmm-paper"])
 
 
 def test_ray_sweep_gives_the_local_results(tmp_path):
