@@ -131,9 +131,9 @@ def _failure_curve(
     run: TrainResult, grid: np.ndarray, episode_failures: Callable[[float], int]
 ) -> np.ndarray:
     """The failures met in training up to each frame of ``grid``."""
-    frames = [frames for frames, _ in run.train_episodes]
+    ends = [frames for frames, _ in run.train_episodes]
     cumulative = np.cumsum([episode_failures(ret) for _, ret in run.train_episodes])
-    return stats.step_curve(list(zip(frames, cumulative)), grid)
+    return stats.step_curve(list(zip(ends, cumulative)), grid)
 
 
 def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str | Path, title: str) -> None:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import gymnasium
 import torch
-from torchrl.envs import GymEnv, RewardSum, TransformedEnv
+from torchrl.envs import EnvBase, GymEnv, RewardSum, TransformedEnv
 
 from dmm_rl import atomic
 from dmm_rl.compare import format_table
@@ -56,11 +56,15 @@ def gymnasium_step() -> Callable[[], object]:
     return step
 
 
-def torchrl_step(env) -> Callable[[], object]:
-    state = {"td": env.reset()}
+def torchrl_step(env: EnvBase) -> Callable[[], object]:
+    """One ``step_and_maybe_reset`` of ``env`` with a random action drawn beforehand (the spec's ``rand()``
+    is not part of the training path: there the policy gives the action)."""
+    actions = env.action_spec.rand((STEPS,))
+    state = {"td": env.reset(), "i": 0}
 
     def step() -> None:
-        td = state["td"].set("action", env.action_spec.rand())
+        state["i"] = (state["i"] + 1) % STEPS
+        td = state["td"].set("action", actions[state["i"]])
         _, state["td"] = env.step_and_maybe_reset(td)
 
     return step

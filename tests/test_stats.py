@@ -184,6 +184,15 @@ def test_area_under_curve():
     assert area_under_curve([(20, 20.0), (50, 30.0)], 100) == pytest.approx((20 * 30 + 30 * 50) / 100)
 
 
+def test_mean_bootstrap_ci_of_the_summary_tables():
+    """The "mean (low-high)" of compare's summary tables is stats.bootstrap_ci(values, "mean")."""
+    low, high = bootstrap_ci([10.0, 10.0, 10.0], "mean")
+    assert low == high == 10.0
+    low, high = bootstrap_ci([0.0, 10.0, 20.0, 30.0], "mean")
+    assert 0.0 < low < 15.0 < high < 30.0
+    assert bootstrap_ci([0.0, 10.0, 20.0, 30.0], "mean") == (low, high)  # seeded: tables reproduce
+
+
 def test_step_curve_is_the_curve_area_under_curve_integrates():
     points = [(20, 20.0), (50, 30.0), (50, 35.0)]  # two episodes ending in the same batch: the last holds
     assert step_curve(points, [0, 19, 20, 49, 50, 100]).tolist() == [0, 0, 20, 20, 35, 35]
