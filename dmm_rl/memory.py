@@ -7,7 +7,10 @@ reads it).
 
 The penalty has two paths with one result (within ``1e-6 + 1e-5 * P`` of the exact float64 value): the dense
 exact form, and a tiled index with a per-query truncation bound (:mod:`dmm_rl.penalty`) that the memory
-builds lazily, keeps outside the ``state_dict``, and picks by itself where it pays.
+builds lazily, keeps outside the ``state_dict``, and picks by itself where it pays. On the indexed path a
+penalty can also be kept as a partial aggregate and later brought up to date with only the points added
+since (:meth:`FailureMemory.penalty_partial` / :meth:`FailureMemory.penalty_from`: what a ``DMMReward`` in a
+replay buffer does for its stored transitions).
 """
 
 from __future__ import annotations
@@ -40,6 +43,10 @@ _INDEX_MIN_SIZE = {
     "sum": {2: 25_000, 4: 15_000, 6: 18_000, 8: 20_000, 10: 40_000},
 }
 _INDEX_MAX_DIM = 10
+# penalty_from computes a cached row afresh when more points were added since its stamp than
+# min(MAX_NEW_POINTS, 4 sqrt(N)), at least 64: about where the dense sum over the new points costs what an
+# indexed query of the N points does (measured on one thread: ~1000 at N = 1e5, ~300 at 1e4).
+MAX_NEW_POINTS = 1024
 
 
 class FailureMemory(nn.Module):
@@ -138,6 +145,7 @@ class FailureMemory(nn.Module):
         # The derived index (not persisted): rebuilt lazily, dropped on clear / load_state_dict.
         self._generation = 0
         self._cache: _IndexCache | None = None
+        self._prints: torch.Tensor | None = None  # derived too: see _fingerprints
         self._weighted = False  # some point has a weight < 1: distances get the weight coordinate
 
     @property
@@ -198,10 +206,11 @@ class FailureMemory(nn.Module):
         self.invalidate_index()
 
     def invalidate_index(self) -> None:
-        """Drops the derived index (done by ``clear`` and ``load_state_dict``; call it after writing the
-        buffers by hand). ``add`` needs none: the index covers the new points with a dense tail."""
+        """Drops the derived index and every cached partial of :meth:`penalty_partial` (done by ``clear``;
+        call it after writing the buffers by hand). ``add`` needs none: the index covers the new points with
+        a dense tail, and a cached partial is brought up to date with the points added since."""
         self._generation += 1
-        self._cache = None
+        self._cache = self._prints = None
 
     # -- reading ----------------------------------------------------------------------------------------
     def penalty(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -212,11 +221,7 @@ class FailureMemory(nn.Module):
         float64 value. An empty memory gives zeros.
         """
         states, actions = self._check_pairs(states, actions, "penalty")
-        if len(self) == 0 or states.shape[0] == 0:
-            return states.new_zeros(states.shape[0])
-        if self.penalty_path == "indexed":
-            return self._indexed(states, actions[:, None, :])[:, 0]
-        return self._dense(self._join(states, actions))
+        return self._finish(self._partial(states, actions[:, None, :]))[:, 0]
 
     def penalty_all_actions(self, states: torch.Tensor) -> torch.Tensor:
         """``P(s, a)`` for every discrete action of each state: ``[B, state_dim]`` -> ``[B, action_dim]``,
@@ -224,15 +229,121 @@ class FailureMemory(nn.Module):
 
         With a factorised index the tile values of a state are computed once and weighted per action.
         """
-        eye = torch.eye(self.action_dim, dtype=self.dtype, device=self.states.device)
-        states, _ = self._check_pairs(states, eye[:1].expand(len(states), -1), "penalty_all_actions")
-        batch, n_act = states.shape[0], self.action_dim
+        states = self._check_states(states, "penalty_all_actions")
+        return self._finish(self._partial(states, self._every_action(len(states))))
+
+    # -- cached partials: a penalty brought up to date with the points added since ------------------------
+    def penalty_partial(
+        self, states: torch.Tensor, actions: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The partial aggregates of ``K`` actions per state now, and the stamp that says which points they
+        cover, for :meth:`penalty_from` to finish later with only the points added since.
+
+        ``actions``: ``[B, K, action_dim]``, or None for every discrete action (``K = action_dim``). Returns
+        ``partial [B, K]`` and ``stamp [B, 2]``: ``total_added`` and a fingerprint of the points held (a
+        function of their values alone, so a stamp stays valid across ``state_dict`` and file round trips of
+        the same points, and a cleared or replaced memory does not match it). A memory on the dense path, or
+        one whose ring has wrapped, computes nothing here (its stamp says so): there the full penalty is what
+        :meth:`penalty_from` gives.
+        """
+        states, actions = self._check_queries(states, actions, "penalty_partial")
+        total = int(self.total_added)
+        prints = self._fingerprints() if self.penalty_path == "indexed" else None
+        stamp = torch.tensor([total, -1], device=states.device).expand(len(states), 2).clone()
+        if prints is None:
+            return states.new_zeros(actions.shape[:2]), stamp
+        stamp[:, 1] = prints[total]
+        return self._partial(states, actions), stamp
+
+    def penalty_from(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor | None,
+        partial: torch.Tensor,
+        stamp: torch.Tensor,
+    ) -> torch.Tensor:
+        """``P`` of ``[B, K]`` queries from their :meth:`penalty_partial`: within the indexed tolerance of
+        :meth:`penalty` (on the dense path: :meth:`penalty` itself).
+
+        A row whose stamp matches the points held, while the ring has not wrapped, and not too far behind
+        (``MAX_NEW_POINTS``, ``4 sqrt(N)`` for a memory of ``N``) adds the points added since its stamp
+        (dense, exact); any other row is computed afresh.
+        """
+        states, actions = self._check_queries(states, actions, "penalty_from")
+        if partial.shape != actions.shape[:2] or stamp.shape != (len(states), 2):
+            raise ValueError(
+                f"FailureMemory.penalty_from: partial {tuple(partial.shape)} and stamp "
+                f"{tuple(stamp.shape)} do not fit {len(states)} states x {actions.shape[1]} actions."
+            )
+        total = int(self.total_added)
+        prints = self._fingerprints() if self.penalty_path == "indexed" else None
+        if prints is None:
+            return self._finish(self._partial(states, actions))
+        since, mark = stamp.to(states.device).unbind(1)
+        most_new = min(MAX_NEW_POINTS, max(64, int(4 * math.sqrt(len(self)))))
+        fresh = (since >= max(0, total - most_new)) & (since <= total)
+        fresh[fresh.clone()] = prints.to(states.device)[since[fresh]] == mark[fresh]
+        partial = partial.to(device=states.device, dtype=self.dtype).clone()
+        stale = ~fresh
+        if stale.any():
+            partial[stale] = self._partial(states[stale], actions[stale])
+        behind = fresh & (since < total)
+        if behind.any():
+            ids = torch.arange(int(since[behind].min()), total, device=self.states.device)  # slot = id
+            points = self._with_weight(self._join(self.states[ids], self.actions[ids]), ids)
+            n_act = actions.shape[1]
+            queries = self._with_weight(
+                self._join(states[behind].repeat_interleave(n_act, 0), actions[behind].flatten(0, 1))
+            )
+            new = kernels.dense_partial(
+                queries,
+                points,
+                self._inv_two_var(),
+                self.aggregate,
+                _CHUNK_BYTES,
+                point_ids=ids,
+                first_id=since[behind].repeat_interleave(n_act),
+            )
+            partial[behind] = kernels.combine(partial[behind], new.reshape(-1, n_act), self.aggregate)
+        return self._finish(partial)
+
+    def _fingerprints(self) -> torch.Tensor | None:
+        """``F[t]`` for ``t <= total_added``: a 62-bit fingerprint of the points ``[0, t)`` (two sums modulo
+        ``2**31 - 1`` of a fixed random projection of each point's bits), extended as points are added;
+        None once the ring has wrapped (then no prefix of the history is held)."""
+        total = int(self.total_added)
+        if total > self.capacity:
+            return None
+        prints = self._prints if self._prints is not None else torch.zeros(1, dtype=torch.long)
+        if len(prints) <= total:
+            start = len(prints) - 1
+            rows = [self.states[start:total], self.actions[start:total], self.weights[start:total, None]]
+            bits = torch.cat(rows, 1).cpu().contiguous().view(torch.int32).long() & 0xFFFFFFFF
+            per_point = (bits[:, :, None] % _PRIME * _projection(bits.shape[1]) % _PRIME).sum(1) % _PRIME
+            last = torch.stack([prints[-1] >> 31, prints[-1] & _PRIME])
+            sums = (last + per_point.cumsum(0)) % _PRIME
+            prints = torch.cat([prints, sums[:, 0] << 31 | sums[:, 1]])
+            self._prints = prints
+        return prints
+
+    # -- the two paths ----------------------------------------------------------------------------------
+    def _partial(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Partial aggregates of ``K`` actions per state (``actions``: ``[B, K, action_dim]``) -> ``[B, K]``,
+        by the path :attr:`penalty_path` picks."""
+        batch, n_act = actions.shape[:2]
         if len(self) == 0 or batch == 0:
             return states.new_zeros(batch, n_act)
         if self.penalty_path == "indexed":
-            return self._indexed(states, eye.expand(batch, -1, -1))
-        joined = self._join(states.repeat_interleave(n_act, 0), eye.repeat(batch, 1))
+            return self._indexed(states, actions)
+        joined = self._join(states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
         return self._dense(joined).reshape(batch, n_act)
+
+    def _finish(self, partial: torch.Tensor) -> torch.Tensor:
+        return kernels.floor(kernels.finish(partial, self.aggregate), len(self), self.dtype)
+
+    def _every_action(self, batch: int) -> torch.Tensor:
+        eye = torch.eye(self.action_dim, dtype=self.dtype, device=self.states.device)
+        return eye.expand(batch, -1, -1)
 
     @property
     def penalty_path(self) -> str:
@@ -252,16 +363,15 @@ class FailureMemory(nn.Module):
         points = self._with_weight(self._join(self.states[:size], self.actions[:size]), slice(0, size))
         queries = self._with_weight(queries)
         ratio = self.donut_ratio if self.kernel == "donut" else None
-        partial = kernels.dense_partial(
+        return kernels.dense_partial(
             queries, points, self._inv_two_var(), self.aggregate, _CHUNK_BYTES, donut_ratio=ratio
         )
-        return kernels.floor(kernels.finish(partial, self.aggregate), size, self.dtype)
 
     def _inv_two_var(self) -> float:
         return 1.0 / (2.0 * float(self.sigma) ** 2)
 
     def _indexed(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Indexed penalty for ``A`` actions per state (``actions``: ``[B, A, action_dim]``) -> ``[B, A]``."""
+        """Indexed partials of ``A`` actions per state (``actions``: ``[B, A, action_dim]``): ``[B, A]``."""
         cache = self._prepared(build=True)
         index, total = cache.index, int(self.total_added)
         device = states.device
@@ -302,26 +412,43 @@ class FailureMemory(nn.Module):
             log_w = -inv_two_var * (acts[:, :, None, :] - cache.groups).square().sum(-1)
         base = base.reshape(q.shape[0], -1)
         partial = index.query(q, log_w, base, self.aggregate, inv_two_var, self.dtype)
-        p = kernels.floor(kernels.finish(partial, self.aggregate), len(self), self.dtype)
-        return p.reshape(batch, n_act).to(device=device, dtype=self.dtype)
+        return partial.reshape(batch, n_act).to(device=device, dtype=self.dtype)
 
     def _prepared(self, build: bool = False) -> _IndexCache:
-        """The current index cache, rebuilt when stale (new memory, too long a tail, other buffers)."""
+        """The current index cache, rebuilt when stale (new memory, too long a tail, other buffers).
+
+        While the ring has not wrapped, the index holds the points ``[0, indexed_until(total))`` and the
+        newer ones wait in the dense tail: a function of ``total_added`` alone, so that every process holding
+        the same points gives the same bits (a resumed run those of the uninterrupted one). Once it has
+        wrapped, it is rebuilt over what the ring holds whenever the tail grows past its limit."""
         total, size = int(self.total_added), len(self)
         scale = tuple(self.state_scale.tolist())
         key = (self._generation, self.states.data_ptr(), self.dtype, scale, self._weighted)
         cache = self._cache
-        if (
-            cache is None
-            or cache.key != key
-            or total < cache.built_total
-            or total - cache.built_total > cache.tail_limit
-            or (build and cache.index is None)
-        ):
+        if total <= self.capacity:
+            moved = cache is not None and cache.built_total != self._indexed_until(total)
+        else:
+            moved = cache is not None and not 0 <= total - cache.built_total <= cache.tail_limit
+        if cache is None or cache.key != key or moved or (build and cache.index is None):
             cache = self._cache = self._build(key, total, size, force=build)
         return cache
 
+    def _tail_limit(self, size: int) -> int:
+        """The most new points the dense tail holds before a rebuild: a power of two, ``size / 16`` within
+        ``[256, 4096]``, and at most ``size`` and half the capacity (distinct slots)."""
+        limit = max(1, min(4096, max(256, size // 16), size, self.capacity // 2))
+        return 1 << (limit.bit_length() - 1)
+
+    def _indexed_until(self, total: int) -> int:
+        """The points ``[0, n)`` an index holds at ``total`` points added (ring not wrapped): ``n >= 1`` for
+        ``total >= 1``."""
+        return total - total % self._tail_limit(total)
+
     def _build(self, key: tuple, total: int, size: int, force: bool) -> _IndexCache:
+        built = self._indexed_until(total) if total <= self.capacity else total
+        tail_limit = self._tail_limit(size)
+        if total <= self.capacity:
+            size = built  # the index holds slots [0, size)
         actions = self.actions[:size].cpu()
         found = kernels.discrete_groups(actions)
         factorised = found is not None
@@ -332,12 +459,10 @@ class FailureMemory(nn.Module):
             self.states.device.type == "cpu"
             and dim <= _INDEX_MAX_DIM
             and min_size is not None
-            and size >= min_size
+            and len(self) >= min_size
         )
-        # new points wait in a dense tail until there are this many (distinct slots: < capacity)
-        tail_limit = int(min(4096, max(256, size // 16), max(1, self.capacity // 2)))
         if not wanted:
-            return _IndexCache(key, total, total, tail_limit, None, None)
+            return _IndexCache(key, built, total, tail_limit, None, None)
         states = self.states[:size].cpu().double()
         if self.state_scale.numel():
             states = states / self.state_scale.cpu().double()
@@ -356,7 +481,8 @@ class FailureMemory(nn.Module):
             *kernels.tile_size(size, self.aggregate),
             capacity=self.capacity,
         )
-        return _IndexCache(key, total, total, tail_limit, index, None if groups is None else groups.double())
+        groups = None if groups is None else groups.double()
+        return _IndexCache(key, built, total, tail_limit, index, groups)
 
     # -- persistence ------------------------------------------------------------------------------------
     def config(self) -> dict:
@@ -488,6 +614,27 @@ class FailureMemory(nn.Module):
             )
         return tuple(checked)
 
+    def _check_states(self, states: torch.Tensor, where: str) -> torch.Tensor:
+        states = torch.as_tensor(states)
+        eye = torch.eye(self.action_dim, dtype=self.dtype, device=self.states.device)
+        return self._check_pairs(states, eye[:1].expand(states.shape[0] if states.ndim else 1, -1), where)[0]
+
+    def _check_queries(
+        self, states: torch.Tensor, actions: torch.Tensor | None, where: str
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, state_dim]`` states and ``[B, K, action_dim]`` actions (None: every discrete action)."""
+        states = self._check_states(states, where)
+        if actions is None:
+            return states, self._every_action(len(states))
+        actions = torch.as_tensor(actions)
+        if actions.ndim != 3 or actions.shape[0] != len(states):
+            raise ValueError(
+                f"FailureMemory.{where}: actions must have shape [{len(states)}, K, {self.action_dim}], "
+                f"got {tuple(actions.shape)}."
+            )
+        flat = self._check_pairs(states.repeat_interleave(actions.shape[1], 0), actions.flatten(0, 1), where)
+        return states, flat[1].reshape(actions.shape)
+
     def _check_weights(self, weights: torch.Tensor | None, n: int) -> torch.Tensor:
         if weights is None:
             return torch.ones(n, dtype=self.dtype, device=self.states.device)
@@ -515,6 +662,14 @@ class FailureMemory(nn.Module):
         if self.state_scale.numel():
             states = states / self.state_scale
         return torch.cat([states, actions], dim=-1)
+
+
+_PRIME = 2**31 - 1
+
+
+def _projection(width: int) -> torch.Tensor:
+    """The fingerprint's fixed multipliers, ``[width, 2]`` in ``[1, 2**31 - 1)``, alike in every process."""
+    return torch.randint(1, _PRIME, (width, 2), generator=torch.Generator().manual_seed(20261213))
 
 
 class _IndexCache:

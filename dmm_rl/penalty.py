@@ -43,7 +43,6 @@ MAX_GROUPS = 64  # more distinct stored actions than this: index the joined (sta
 _EVAL_BYTES = 8 * 2**20  # float64 exponents per evaluation chunk
 _F32_WIDTH = 8.0  # tiles up to this many sigma wide (half-diagonal) are evaluated in float32
 _MM32_WIDTH = 2.0  # ... and up to this many as float32 products
-_GEN = torch.Generator().manual_seed(0)
 
 
 def exp_floor(dtype: torch.dtype) -> float:
@@ -81,22 +80,26 @@ def dense_partial(
     aggregate: str,
     chunk_bytes: int,
     donut_ratio: float | None = None,
+    point_ids: torch.Tensor | None = None,
+    first_id: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Exact partial aggregate of all ``points`` per query, ``[B, D] x [N, D] -> [B]``, in their dtype.
 
     ``torch.cdist`` without the matmul trick (exact differences), chunked so that the two
     ``[rows, cols]`` temporaries stay under ``chunk_bytes``. With ``donut_ratio`` the kernel is the donut
     ``(exp(-d^2 / (2 (ratio sigma)^2)) - exp(-d^2 / (2 sigma^2))) / donut_peak(ratio)``: 0 at the point, 1 on
-    its ring, in [0, 1].
+    its ring, in [0, 1]. With ``point_ids [N]`` and ``first_id [B]``, a query counts only the points whose
+    id is at least its own ``first_id`` (the points added since a cached partial).
     """
     peak = donut_peak(donut_ratio) if donut_ratio is not None else 1.0
     lo = exp_floor(queries.dtype)
     rows = min(queries.shape[0], 4096)
     cols = max(1, chunk_bytes // (2 * queries.element_size() * rows))
+    masked = point_ids is not None and first_id is not None
     out = []
-    for q in queries.split(rows):
+    for i, q in enumerate(queries.split(rows)):
         acc = q.new_zeros(q.shape[0])
-        for p in points.split(cols):
+        for j, p in enumerate(points.split(cols)):
             d2 = torch.cdist(q, p, compute_mode="donot_use_mm_for_euclid_dist").square_()
             if donut_ratio is None:
                 k = d2.mul_(-inv_two_var).clamp_min_(lo).exp_()
@@ -104,6 +107,9 @@ def dense_partial(
                 inner = (d2 * -inv_two_var).clamp_min_(lo).exp_()
                 k = d2.mul_(-inv_two_var / donut_ratio**2).clamp_min_(lo).exp_().sub_(inner).div_(peak)
                 k = k.clamp_(0.0, 1.0)
+            if masked:
+                ids = point_ids[j * cols : (j + 1) * cols]
+                k.masked_fill_(ids[None, :] < first_id[i * rows : (i + 1) * rows, None], 0.0)
             if aggregate == "sum":
                 acc += k.sum(1)
             elif aggregate == "max":
@@ -131,7 +137,8 @@ def discrete_groups(actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] 
     if ((actions == 0) | (actions == 1)).all() and (actions.sum(1) == 1).all():
         group = actions.argmax(1)
     else:
-        code = actions.double() @ torch.randn(actions.shape[1], dtype=torch.float64, generator=_GEN)
+        g = torch.Generator().manual_seed(0)  # the same projection every call: the same groups
+        code = actions.double() @ torch.randn(actions.shape[1], dtype=torch.float64, generator=g)
         codes, group = torch.unique(code, return_inverse=True)
         if len(codes) > MAX_GROUPS:
             return None

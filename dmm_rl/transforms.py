@@ -13,7 +13,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Compose, Transform
 
 from dmm_rl.memory import FailureMemory
 
@@ -167,6 +168,8 @@ class FailureRecorder(Transform):
 
 
 SHAPINGS = ("penalty", "contrastive", "potential")
+# Where a DMMReward in a replay buffer keeps each transition's partial penalties (written at extend).
+CACHE_KEY = "dmm_cache"
 
 
 class DMMReward(Transform):
@@ -192,7 +195,11 @@ class DMMReward(Transform):
     * in a ``TransformedEnv``: the shaping is computed at collection time, from the memory as it is then;
     * appended to a replay buffer: it is recomputed at sample time from the memory as it is now, so a
       transition stored before a failure was recorded is shaped by the current failure set. The base reward
-      is ``("next", env_reward_key)`` when the transition has one, so it is never shaped twice.
+      is ``("next", env_reward_key)`` when the transition has one, so it is never shaped twice. Where the
+      memory is large enough to be indexed, ``extend`` stores each transition's partial penalties under
+      ``"dmm_cache"`` and sampling adds only the failures recorded since
+      (:meth:`FailureMemory.penalty_from`: the same result within the indexed tolerance, a fraction of the
+      work); elsewhere sampling computes them afresh.
 
     Args:
         memory: the memory to read (shared by reference with the :class:`FailureRecorder` that writes it;
@@ -253,24 +260,47 @@ class DMMReward(Transform):
     ) -> torch.Tensor:
         """The shaped reward of a batch of transitions (any leading batch shape; ``next_states`` is needed by
         the ``"potential"`` form only)."""
+        return self._shaped(states, actions, reward, next_states, cache=None)
+
+    def _shaped(self, states, actions, reward, next_states, cache: TensorDictBase | None) -> torch.Tensor:
         batch = reward.shape[: states.ndim - 1]
+        states_q, actions_q, n = self._queries(states, actions, next_states, batch)
+        flat_actions = actions.reshape(batch.numel(), -1)
+        if cache is None:
+            if actions_q is None:
+                p = self.memory.penalty_all_actions(states_q)
+            else:
+                p = self.memory.penalty(states_q, actions_q[:, 0])[:, None]
+        else:  # [*batch, n, K] partials, [*batch, 2] stamps -> the query rows' (n blocks of the batch)
+            partial = cache.get("partial").reshape(batch.numel(), n, -1).transpose(0, 1).flatten(0, 1)
+            stamp = cache.get("stamp").reshape(batch.numel(), 2).repeat(n, 1)
+            p = self.memory.penalty_from(states_q, actions_q, partial, stamp)
+        term = self._term(p, flat_actions)
+        return reward + term.to(reward.dtype).reshape(batch + (1,) * (reward.ndim - len(batch)))
+
+    def _queries(
+        self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor | None, batch: torch.Size
+    ) -> tuple[torch.Tensor, torch.Tensor | None, int]:
+        """What the shaping asks the memory, ``n`` blocks of the flattened batch: states ``[n B, state_dim]``
+        and actions ``[n B, 1, action_dim]`` (None: every discrete action)."""
         states = states.reshape(batch.numel(), -1)
         if self.shaping == "potential":
             if next_states is None:
                 raise ValueError("DMMReward: the 'potential' shaping needs the next states.")
-            next_states = next_states.reshape(batch.numel(), -1)
-            both = self.memory.penalty_all_actions(torch.cat([states, next_states]))
-            phi, next_phi = (-self.lam * both.amax(-1)).chunk(2)
-            term = self.gamma * next_phi - phi
-        else:
-            actions = actions.reshape(batch.numel(), -1)
-            if self.shaping == "penalty":
-                term = -self.lam * self.memory.penalty(states, actions)
-            else:
-                chosen = _one_hot_index(actions, self.memory.action_dim)
-                every = self.memory.penalty_all_actions(states)
-                term = -self.lam * (every.gather(1, chosen[:, None])[:, 0] - every.amin(-1))
-        return reward + term.to(reward.dtype).reshape(batch + (1,) * (reward.ndim - len(batch)))
+            return torch.cat([states, next_states.reshape(batch.numel(), -1)]), None, 2
+        if self.shaping == "contrastive":
+            return states, None, 1
+        return states, actions.reshape(batch.numel(), 1, -1), 1
+
+    def _term(self, p: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The shaping term of each transition from the memory's answers ``p`` to :meth:`_queries`."""
+        if self.shaping == "potential":
+            phi, next_phi = (-self.lam * p.amax(-1)).chunk(2)
+            return self.gamma * next_phi - phi
+        if self.shaping == "contrastive":
+            chosen = _one_hot_index(actions, self.memory.action_dim)
+            return -self.lam * (p.gather(1, chosen[:, None])[:, 0] - p.amin(-1))
+        return -self.lam * p[:, 0]
 
     # in an env: time-t state and action, time-t+1 reward
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -296,8 +326,34 @@ class DMMReward(Transform):
             nxt.set(self.env_reward_key, reward)
         states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         next_states = nxt.get(self.observation_key) if self.shaping == "potential" else None
-        nxt.set(self.reward_key, self.shaped(states, actions, reward, next_states))
+        cache = tensordict.get(CACHE_KEY, None)
+        nxt.set(self.reward_key, self._shaped(states, actions, reward, next_states, cache))
         return tensordict
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """At a replay buffer's ``extend``: stores the memory's partial penalties of each transition under
+        ``CACHE_KEY``, so that sampling adds only the failures recorded since
+        (:meth:`FailureMemory.penalty_partial`; where the memory takes its dense path nothing is computed
+        and sampling computes the penalty afresh). In an env it does nothing."""
+        if self._in_env() or "next" not in tensordict.keys():
+            return tensordict
+        batch = tensordict.batch_size
+        states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
+        next_states = tensordict.get(("next", self.observation_key)) if self.shaping == "potential" else None
+        states_q, actions_q, n = self._queries(states, actions, next_states, batch)
+        partial, stamp = self.memory.penalty_partial(states_q, actions_q)
+        partial = partial.reshape(n, batch.numel(), -1).transpose(0, 1).reshape(*batch, n, -1)
+        cache = {"partial": partial, "stamp": stamp[: batch.numel()].reshape(*batch, 2)}
+        return tensordict.set(CACHE_KEY, tensordict.empty().update(cache))
+
+    def _in_env(self) -> bool:
+        """Whether an env holds this transform (directly or through Composes), not a replay buffer."""
+        holder = self
+        while True:
+            ref = holder.__dict__.get("_container")
+            holder = ref() if ref is not None else None
+            if not isinstance(holder, Compose):
+                return isinstance(holder, EnvBase)
 
     def transform_output_spec(self, output_spec: Composite) -> Composite:
         output_spec = output_spec.clone()

@@ -9,8 +9,9 @@ steps (CartPole-v1, 256-256 MLP, batch 64). This script times each part on one t
 * an env step: raw gymnasium, TorchRL's ``GymEnv``, ``GymEnv`` + ``RewardSum`` (as dmm_rl trains), and
   one frame of dmm_rl's ``Collector`` (env, transforms and the epsilon-greedy ``QValueActor`` policy);
 * one frame of SB3's ``collect_rollouts`` (its env step and policy);
-* a gradient step: TorchRL's ``DQNLoss`` with ``HardUpdate`` as dmm_rl runs it, the same update written in
-  plain torch on the same network and batch, and SB3's ``DQN.train`` per gradient step.
+* a gradient step: TorchRL's ``DQNLoss`` with ``HardUpdate`` as dmm_rl runs it (and with torch's fused Adam
+  kernel), the same update written in plain torch on the same network and batch, and SB3's ``DQN.train``
+  per gradient step.
 
 Prints a table (ms per call, and per 256-step block) and writes JSON: the profile behind the README's
 "Training loop" paragraph, as a command.
@@ -78,10 +79,13 @@ def collector_frame(trainer: Trainer) -> Callable[[], object]:
     return lambda: trainer.buffer.extend(next(frames).reshape(-1))
 
 
-def dqnloss_update(trainer: Trainer) -> Callable[[], object]:
+def dqnloss_update(trainer: Trainer, fused: bool = False) -> Callable[[], object]:
     """dmm_rl's gradient step as :class:`dmm_rl.dqn.Trainer` runs it: minibatches split from one sampled
-    block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``."""
+    block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``.
+    ``fused``: the same with torch's fused Adam kernel (faster, not bit-identical, so not the default)."""
     c, loss, optim = trainer.config, trainer.loss, trainer.optim
+    if fused:
+        optim = torch.optim.Adam(loss.parameters(), lr=c.lr, fused=True)
     batches: list = []
 
     def update() -> None:
@@ -168,6 +172,7 @@ def main() -> None:
         ("dmm_rl Collector frame (env + policy)", "collection", 1, STEPS, collector_frame(trainer)),
         ("SB3 collect_rollouts frame", "collection", 1, STEPS, sb3_frames),
         ("dmm_rl DQNLoss update", "update", UPDATES, 1, dqnloss_update(trainer)),
+        ("DQNLoss update, fused Adam", "update", UPDATES, 1, dqnloss_update(trainer, fused=True)),
         ("plain torch update, same net", "update", UPDATES, 1, plain_torch_update(trainer)),
         ("SB3 DQN.train update", "update", UPDATES, 1, sb3_update),
     ]

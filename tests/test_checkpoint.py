@@ -20,7 +20,7 @@ from tensordict import TensorDict
 from torchrl.data import Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase, StepCounter, TransformedEnv
 
-from dmm_rl import checkpoint
+from dmm_rl import FailureMemory, checkpoint
 from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.compare import checkpoint_options, run_comparison
 from dmm_rl.dqn import DMMConfig, DQNConfig, Trainer, train
@@ -87,18 +87,34 @@ def final_state(root: Path) -> dict:
     return state
 
 
-def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch):
+def warm_memory(path: Path, n: int = 5000) -> str:
+    """A saved memory of ``n`` CartPole-like failures: enough that the memory takes its indexed path, and
+    the replay buffer's DMMReward keeps partial penalties (the cache a resume must carry bit for bit)."""
+    g = torch.Generator().manual_seed(0)
+    memory = FailureMemory(4, 2, capacity=10_000)
+    states = torch.randn(n, 4, generator=g) * torch.tensor([1.0, 1.0, 0.15, 1.5])
+    memory.add(states, torch.eye(2)[torch.randint(2, (n,), generator=g)])
+    memory.save(path)
+    return str(path)
+
+
+@pytest.mark.parametrize("warm", [False, True], ids=["dense", "indexed-cached"])
+def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm):
+    base = SHORT
+    if warm:
+        dmm = dataclasses.replace(DMM, capacity=10_000, initial_memory=warm_memory(tmp_path / "warm.pt"))
+        base = dataclasses.replace(SHORT, dmm=dmm)
     # the reference saves once, at its end, so that its whole state can be compared
     ref = train(
         dataclasses.replace(
-            SHORT,
+            base,
             log_dir=str(tmp_path / "ref"),
             checkpoint_every=10**9,
             checkpoint_dir=str(tmp_path / "ref_ck"),
         )
     )
     config = dataclasses.replace(
-        SHORT, log_dir=str(tmp_path / "run"), checkpoint_every=512, checkpoint_dir=str(tmp_path / "ck")
+        base, log_dir=str(tmp_path / "run"), checkpoint_every=512, checkpoint_dir=str(tmp_path / "ck")
     )
     log = Trainer._log
 
@@ -119,7 +135,8 @@ def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch):
     assert resumed.frames == ref.frames == 1536
     for name in ("losses", "train_episodes", "eval_history", "test_returns", "failures", "frames_to_solve"):
         assert getattr(resumed, name) == getattr(ref, name), name
-    assert resumed.losses and len(resumed.memory) == resumed.failures > 0
+    assert resumed.losses and len(resumed.memory) - 5000 * warm == resumed.failures > 0
+    assert resumed.memory.penalty_path == ("indexed" if warm else "dense")
     for p, q in zip(ref.actor.parameters(), resumed.actor.parameters()):
         assert torch.equal(p, q)
     assert torch.equal(ref.memory.states, resumed.memory.states)

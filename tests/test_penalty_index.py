@@ -133,9 +133,10 @@ def test_penalty_all_actions_is_each_action(mode, aggregate):
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
 def test_adding_after_querying_stays_exact(aggregate):
-    memory, qs, qa, g = filled(2000, 3, aggregate, 0.3, capacity=2100, penalty_mode="indexed")
+    memory, qs, qa, g = filled(2048, 3, aggregate, 0.3, capacity=2100, penalty_mode="indexed")
     memory.penalty(qs, qa)
     built = memory._cache
+    assert built.built_total == 2048  # the index holds [0, 2048): a multiple of its tail limit, 256
     # points near the queries go to the dense tail: the index is not rebuilt
     memory.add(qs[:40] + 0.01, qa[:40])
     assert_within_tolerance(memory.penalty(qs, qa), reference(memory, qs, qa))
@@ -207,3 +208,18 @@ def test_huge_coordinates_take_the_dense_path(dtype, coordinate):
     memory.add(queries[2:], torch.zeros(1, 1, dtype=dtype))  # a huge point
     p = memory.penalty(torch.zeros(2, 1, dtype=dtype), torch.zeros(2, 1, dtype=dtype))
     assert p.tolist() == [1.0, 1.0]
+
+
+@pytest.mark.parametrize("aggregate", AGGREGATES)
+def test_same_points_give_the_same_bits_whatever_the_query_history(aggregate):
+    """While the ring has not wrapped, what the index holds is a function of ``total_added``: a memory queried
+    after every add and a fresh copy of its points answer bit for bit alike (a resumed run needs it)."""
+    memory, qs, qa, g = filled(3000, 4, aggregate, 0.3, capacity=20_000)
+    for n in (1, 50, 300, 700):  # crosses rebuilds and the auto path's choice
+        memory.add(torch.randn(n, 4, generator=g), torch.eye(2)[torch.randint(2, (n,), generator=g)])
+        memory.penalty(qs, qa)
+        fresh = FailureMemory(4, 2, sigma=0.3, capacity=20_000, aggregate=aggregate)
+        fresh.load_state_dict(memory.state_dict())
+        assert memory.penalty_path == fresh.penalty_path
+        assert torch.equal(memory.penalty(qs, qa), fresh.penalty(qs, qa))
+        assert torch.equal(memory.penalty_all_actions(qs), fresh.penalty_all_actions(qs))
