@@ -158,3 +158,21 @@ def test_in_an_env_no_cache_is_written():
     check_env_specs(env)
     data = env.rollout(5)
     assert CACHE_KEY not in data.keys()
+
+
+def test_rows_stored_before_the_transform_was_appended_are_shaped_exactly():
+    """Rows extended before the DMMReward joined the buffer hold no partials (the storage fills the new key
+    with zeros: a stamp of no points, which is true of them); they are shaped like the others."""
+    g = torch.Generator().manual_seed(2)
+    memory, *_ = filled(1500, 3, "max", 0.5, capacity=5000, penalty_mode="indexed")
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=100)
+    buffer.extend(transitions(100, g))
+    shaping = DMMReward(memory, lam=0.5)
+    buffer.append_transform(shaping)
+    buffer.extend(transitions(100, g))
+    new_points(memory, 20, g)
+    raw = buffer.storage[:200]
+    exact = shaping.shaped(raw["observation"], raw["action"], raw["next", "reward"])
+    every = reference_all(memory, raw["observation"])
+    tol = 0.5 * (1e-6 + 1e-5 * every).sum(1, keepdim=True) + 1e-6
+    assert ((buffer[:200]["next", "reward"] - exact).abs() <= tol).all()
