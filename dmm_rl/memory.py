@@ -229,7 +229,7 @@ class FailureMemory(nn.Module):
 
         With a factorised index the tile values of a state are computed once and weighted per action.
         """
-        states = self._check_states(states, "penalty_all_actions")
+        states = self._check_rows(states, "states", self.state_dim, "penalty_all_actions")
         return self._finish(self._partial(states, self._every_action(len(states))))
 
     # -- cached partials: a penalty brought up to date with the points added since ------------------------
@@ -595,35 +595,33 @@ class FailureMemory(nn.Module):
     def _check_pairs(
         self, states: torch.Tensor, actions: torch.Tensor, where: str
     ) -> tuple[torch.Tensor, ...]:
-        checked = []
-        for name, value, dim in (("states", states, self.state_dim), ("actions", actions, self.action_dim)):
-            value = torch.as_tensor(value)
-            if value.ndim != 2 or value.shape[1] != dim:
-                raise ValueError(
-                    f"FailureMemory.{where}: {name} must have shape [B, {dim}], got {tuple(value.shape)}."
-                )
-            if value.is_complex():
-                raise ValueError(f"FailureMemory.{where}: {name} must be real numbers, got {value.dtype}.")
-            value = value.to(device=self.states.device, dtype=self.dtype)
-            if not torch.isfinite(value).all():
-                raise ValueError(f"FailureMemory.{where}: {name} contains NaN or inf.")
-            checked.append(value)
-        if checked[0].shape[0] != checked[1].shape[0]:
+        states = self._check_rows(states, "states", self.state_dim, where)
+        actions = self._check_rows(actions, "actions", self.action_dim, where)
+        if states.shape[0] != actions.shape[0]:
             raise ValueError(
-                f"FailureMemory.{where}: {checked[0].shape[0]} states but {checked[1].shape[0]} actions."
+                f"FailureMemory.{where}: {states.shape[0]} states but {actions.shape[0]} actions."
             )
-        return tuple(checked)
+        return states, actions
 
-    def _check_states(self, states: torch.Tensor, where: str) -> torch.Tensor:
-        states = torch.as_tensor(states)
-        eye = torch.eye(self.action_dim, dtype=self.dtype, device=self.states.device)
-        return self._check_pairs(states, eye[:1].expand(states.shape[0] if states.ndim else 1, -1), where)[0]
+    def _check_rows(self, value: torch.Tensor, name: str, dim: int, where: str) -> torch.Tensor:
+        """``value`` as ``[B, dim]`` finite real rows in the memory's device and dtype, or a clear error."""
+        value = torch.as_tensor(value)
+        if value.ndim != 2 or value.shape[1] != dim:
+            raise ValueError(
+                f"FailureMemory.{where}: {name} must have shape [B, {dim}], got {tuple(value.shape)}."
+            )
+        if value.is_complex():
+            raise ValueError(f"FailureMemory.{where}: {name} must be real numbers, got {value.dtype}.")
+        value = value.to(device=self.states.device, dtype=self.dtype)
+        if not torch.isfinite(value).all():
+            raise ValueError(f"FailureMemory.{where}: {name} contains NaN or inf.")
+        return value
 
     def _check_queries(
         self, states: torch.Tensor, actions: torch.Tensor | None, where: str
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``[B, state_dim]`` states and ``[B, K, action_dim]`` actions (None: every discrete action)."""
-        states = self._check_states(states, where)
+        states = self._check_rows(states, "states", self.state_dim, where)
         if actions is None:
             return states, self._every_action(len(states))
         actions = torch.as_tensor(actions)
@@ -632,8 +630,8 @@ class FailureMemory(nn.Module):
                 f"FailureMemory.{where}: actions must have shape [{len(states)}, K, {self.action_dim}], "
                 f"got {tuple(actions.shape)}."
             )
-        flat = self._check_pairs(states.repeat_interleave(actions.shape[1], 0), actions.flatten(0, 1), where)
-        return states, flat[1].reshape(actions.shape)
+        flat = self._check_rows(actions.flatten(0, 1), "actions", self.action_dim, where)
+        return states, flat.reshape(actions.shape)
 
     def _check_weights(self, weights: torch.Tensor | None, n: int) -> torch.Tensor:
         if weights is None:
