@@ -27,7 +27,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, GymEnv, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 from dmm_rl import checkpoint
 from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.exploration import FailureAwareEGreedy
+from dmm_rl.greedy import FirstMaxQValueActor
 from dmm_rl.memory import FailureMemory
 from dmm_rl.transforms import (
     SHAPINGS,
@@ -257,10 +258,11 @@ def random_frames(config: DQNConfig) -> int:
     return math.ceil(config.learning_starts / config.frames_per_batch) * config.frames_per_batch
 
 
-def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> QValueActor:
-    """A Q-network (MLP with ReLU) wrapped as TorchRL's greedy ``QValueActor``."""
+def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> FirstMaxQValueActor:
+    """A Q-network (MLP with ReLU) wrapped as a greedy ``QValueActor`` whose tied rows pick their first
+    maximum (:mod:`dmm_rl.greedy`)."""
     net = MLP(out_features=env.action_spec.shape[-1], num_cells=list(hidden), activation_class=torch.nn.ReLU)
-    return QValueActor(net, in_keys=["observation"], spec=env.action_spec)
+    return FirstMaxQValueActor(net, in_keys=["observation"], spec=env.action_spec)
 
 
 @torch.no_grad()

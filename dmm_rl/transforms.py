@@ -16,6 +16,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Compose, Transform
 
+from dmm_rl.greedy import first_max
 from dmm_rl.memory import FailureMemory
 
 Predicate = Callable[[TensorDictBase], torch.Tensor]
@@ -367,9 +368,9 @@ class DMMReward(Transform):
 
 
 def _one_hot_index(actions: torch.Tensor, n: int) -> torch.Tensor:
-    """The index of each one-hot action row ``[B, n]``: its first 1, the action a OneHot env executes (a
-    greedy ``QValueModule`` marks every tied maximum, so a row can hold two 1s); a clear error for any other
-    encoding."""
+    """The index of each one-hot action row ``[B, n]``: its first 1 (:func:`dmm_rl.greedy.first_max`, the
+    action a OneHot env executes; TorchRL's own ``QValueModule`` marks every tied maximum, so a row from a
+    user's pipeline can hold two 1s); a clear error for any other encoding."""
     if actions.shape[-1] != n or not ((actions == 0) | (actions == 1)).all() or not actions.any(-1).all():
         raise ValueError(f"DMMReward: 'contrastive' needs one-hot actions of {n}; got other rows.")
-    return actions.argmax(-1)
+    return first_max(actions)
