@@ -63,7 +63,7 @@ def bench_one(n: int, dim: int, aggregate: str, batch: int) -> dict:
         "indexed_ms": 1e3 * t_index,
         "build_s": t_build,
         "speedup": t_dense / t_index,
-        "index_mb": indexed._cache.index.nbytes / 2**20,
+        "index_mb": indexed.backend.cache.index.nbytes / 2**20,
         "max_abs_diff": float(err.max()),
         "max_err_over_tol": float((err / (1e-6 + 1e-5 * exact.abs())).max()),
         "auto_path": make_memory(n, state_dim, aggregate, "auto", torch.float32).penalty_path,

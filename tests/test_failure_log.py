@@ -57,8 +57,8 @@ def test_npz_fixture_and_own_format(tmp_path):
     assert torch.equal(indexed.actions[:6], ACTIONS)
 
 
-def test_from_file_delegates():
-    memory = FailureMemory.from_file(FIXTURES / "failures.csv", sigma=0.3)
+def test_load_failures_reads_a_csv_log():
+    memory = load_failures(FIXTURES / "failures.csv", sigma=0.3)
     assert torch.equal(memory.states[:6], STATES)
 
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-import dmm_rl.memory as memory_module
+import dmm_rl.kernels.backend as backend_module
 from dmm_rl import FailureMemory
 
 
@@ -62,7 +62,7 @@ def test_chunked_equals_unchunked(monkeypatch, aggregate):
     memory, fs, fa = filled(n=300, aggregate=aggregate, dtype=torch.float64)
     qs, qa = fs[:40] * 0.9, fa[:40]
     whole = memory.penalty(qs, qa)
-    monkeypatch.setattr(memory_module, "_CHUNK_BYTES", 16 * 8 * 40)  # a few points per chunk
+    monkeypatch.setattr(backend_module, "CHUNK_BYTES", 16 * 8 * 40)  # a few points per chunk
     torch.testing.assert_close(memory.penalty(qs, qa), whole, rtol=1e-12, atol=0)
 
 
@@ -199,3 +199,27 @@ def test_bad_input_raises_and_adds_nothing(states, actions, message):
         with pytest.raises(ValueError, match=message):
             method(states, actions)
     assert len(memory) == 5 and int(memory.total_added) == 5
+
+
+def test_a_refused_add_writes_nothing_even_on_a_wrapped_ring():
+    """All or nothing: the donut kernel refuses weights, and the refusal comes before any slot is written."""
+    memory = FailureMemory(2, 2, sigma=0.5, capacity=4, kernel="donut")
+    memory.add(torch.arange(12.0).reshape(6, 2), torch.eye(2).repeat(3, 1))  # wrapped: holds points 2..5
+    before = {k: v.clone() for k, v in memory.state_dict().items()}
+    with pytest.raises(ValueError, match="donut kernel takes no weights"):
+        memory.add(torch.zeros(3, 2), torch.eye(2)[[0, 1, 0]], torch.tensor([1.0, 0.5, 1.0]))
+    assert all(torch.equal(before[k], v) for k, v in memory.state_dict().items())
+
+
+def test_save_and_load_keep_a_wrapped_ring_as_it_was(tmp_path):
+    memory = FailureMemory(1, 1, sigma=0.5, capacity=100)
+    memory.add(torch.arange(250.0)[:, None], torch.ones(250, 1))
+    memory.save(tmp_path / "m.pt")
+    loaded = FailureMemory.load(tmp_path / "m.pt")
+    assert int(loaded.total_added) == 250 and len(loaded) == 100
+    assert torch.equal(loaded.states, memory.states)  # the same slots: the next add overwrites the oldest
+    for m in (memory, loaded):
+        m.add(torch.tensor([[999.0]]), torch.ones(1, 1))
+    assert torch.equal(loaded.states, memory.states) and 150.0 not in loaded.states
+    bigger = FailureMemory.load(tmp_path / "m.pt", capacity=500)  # another ring: the points, oldest first
+    assert len(bigger) == 100 and bigger.states[:100, 0].tolist() == list(range(150, 250))

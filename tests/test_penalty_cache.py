@@ -9,9 +9,9 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-import dmm_rl.memory as memory_module
+import dmm_rl.kernels.stamps as stamps_module
 from dmm_rl import DMMReward, FailureMemory
-from dmm_rl import penalty as kernels
+from dmm_rl.kernels import dense
 from dmm_rl.transforms import CACHE_KEY
 
 
@@ -55,7 +55,7 @@ def test_stale_partials_are_computed_afresh(aggregate, monkeypatch):
     one = qa[:, None, :]
     partial, stamp = memory.penalty_partial(qs, one)
     new_points(memory, 50, g)
-    monkeypatch.setattr(memory_module, "MAX_NEW_POINTS", 20)  # too far behind
+    monkeypatch.setattr(stamps_module, "MAX_NEW_POINTS", 20)  # too far behind
     assert_within_tolerance(memory.penalty_from(qs, one, partial, stamp)[:, 0], reference(memory, qs, qa))
     monkeypatch.undo()
     new_points(memory, 100, g)  # the ring wraps: cached points were overwritten
@@ -77,7 +77,7 @@ def test_a_stamp_holds_for_the_same_points_only(aggregate):
     one = qa[:, None, :]
     partial, stamp = sentinel(memory, qs, qa)
     read = memory.penalty_from(qs, one, partial, stamp)[:, 0]
-    assert torch.allclose(read, kernels.finish(partial[:, 0], aggregate))  # valid: the cache is used
+    assert torch.allclose(read, dense.finish(partial[:, 0], aggregate))  # valid: the cache is used
     # the same points elsewhere (a state_dict or file round trip): still valid
     copy = FailureMemory(3, 2, sigma=0.4, capacity=4000, aggregate=aggregate, penalty_mode="indexed")
     copy.load_state_dict(memory.state_dict())

@@ -1,12 +1,12 @@
-"""The indexed penalty (dmm_rl.penalty): equal to the float64 dense form within 1e-6 + 1e-5 * P, exact
+"""The indexed penalty (dmm_rl.kernels): equal to the float64 dense form within 1e-6 + 1e-5 * P, exact
 after adds, ring overwrites, clear and load_state_dict; the discrete-action factorisation; the auto choice."""
 
 import pytest
 import torch
 
-import dmm_rl.memory as memory_module
+import dmm_rl.kernels.backend as backend_module
 from dmm_rl import FailureMemory
-from dmm_rl import penalty as kernels
+from dmm_rl.kernels import tiled as kernels
 
 AGGREGATES = ["sum", "max", "noisy_or"]
 
@@ -83,7 +83,7 @@ def test_indexed_matches_float64_dense(aggregate, n, state_dim, sigma, kind):
     memory, qs, qa, _ = filled(n, state_dim, aggregate, sigma, kind, penalty_mode="indexed")
     assert memory.penalty_path == "indexed"
     assert_within_tolerance(memory.penalty(qs, qa), reference(memory, qs, qa))
-    assert memory._cache.index is not None and memory._cache.groups is not None  # factorised
+    assert memory.backend.cache.index is not None and memory.backend.cache.groups is not None  # factorised
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
@@ -103,18 +103,18 @@ def test_continuous_actions_index_the_joined_vectors(aggregate):
     memory.add(torch.randn(2000, 3, generator=g), torch.rand(2000, 2, generator=g))
     qs, qa = torch.randn(64, 3, generator=g), torch.rand(64, 2, generator=g)
     assert_within_tolerance(memory.penalty(qs, qa), reference(memory, qs, qa))
-    assert memory._cache.groups is None
+    assert memory.backend.cache.groups is None
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
 def test_factorised_equals_direct_for_one_hot_actions(aggregate, monkeypatch):
     memory, qs, qa, _ = filled(1500, 3, aggregate, 0.6, n_actions=3, penalty_mode="indexed")
     factorised = memory.penalty(qs, qa)
-    assert memory._cache.groups is not None
+    assert memory.backend.cache.groups is not None
     monkeypatch.setattr(kernels, "MAX_GROUPS", 0)  # no factorisation: one index over [state, action]
     memory.invalidate_index()
     direct = memory.penalty(qs, qa)
-    assert memory._cache.groups is None
+    assert memory.backend.cache.groups is None
     exact = reference(memory, qs, qa)
     assert_within_tolerance(factorised, exact)
     assert_within_tolerance(direct, exact)
@@ -135,7 +135,7 @@ def test_penalty_all_actions_is_each_action(mode, aggregate):
 def test_adding_after_querying_stays_exact(aggregate):
     memory, qs, qa, g = filled(2048, 3, aggregate, 0.3, capacity=2100, penalty_mode="indexed")
     memory.penalty(qs, qa)
-    built = memory._cache
+    built = memory.backend.cache
     assert built.built_total == 2048  # the index holds [0, 2048): a multiple of its tail limit, 256
     # points near the queries go to the dense tail: the index is not rebuilt
     memory.add(qs[:40] + 0.01, qa[:40])
@@ -143,13 +143,13 @@ def test_adding_after_querying_stays_exact(aggregate):
     # the ring wraps: new points overwrite indexed ones, which must leave the index
     memory.add(qs * 0.5, qa)
     memory.add(torch.randn(60, 3, generator=g), torch.eye(2)[torch.randint(2, (60,), generator=g)])
-    assert int(memory.total_added) > memory.capacity and memory._cache is built
+    assert int(memory.total_added) > memory.capacity and memory.backend.cache is built
     assert_within_tolerance(memory.penalty(qs, qa), reference(memory, qs, qa))
-    assert memory._cache is built and int(memory.total_added) - built.built_total <= built.tail_limit
+    assert memory.backend.cache is built and int(memory.total_added) - built.built_total <= built.tail_limit
     # a long tail triggers a rebuild, still exact
     memory.add(torch.randn(2000, 3, generator=g), torch.eye(2)[torch.randint(2, (2000,), generator=g)])
     assert_within_tolerance(memory.penalty(qs, qa), reference(memory, qs, qa))
-    assert memory._cache is not built
+    assert memory.backend.cache is not built
 
 
 def test_clear_and_load_state_dict_drop_the_index():
@@ -174,11 +174,11 @@ def test_index_is_not_persisted():
 def test_auto_picks_dense_for_tiny_memories_and_high_dims():
     tiny, qs, qa, _ = filled(50, 4, "max", 0.3)
     assert tiny.penalty_mode == "auto" and tiny.penalty_path == "dense"
-    size = memory_module._INDEX_MIN_SIZE["max"][4]
+    size = backend_module.INDEX_MIN_SIZE["max"][4]
     large, qs, qa, _ = filled(size, 4, "max", 0.3)
     assert large.penalty_path == "indexed"
     assert_within_tolerance(large.penalty(qs, qa), reference(large, qs, qa))
-    wide, _, _, _ = filled(size, memory_module._INDEX_MAX_DIM + 1, "max", 0.3)
+    wide, _, _, _ = filled(size, backend_module.INDEX_MAX_DIM + 1, "max", 0.3)
     assert wide.penalty_path == "dense"
     large.penalty_mode = "dense"
     assert large.penalty_path == "dense"

@@ -1,0 +1,23 @@
+"""TorchRL transforms around a shared :class:`~dmm_rl.FailureMemory`, one idea per module.
+
+The data path is one-directional: :class:`FailureRecorder` (:mod:`.recorder`) writes failures into the
+memory, the memory holds them, :class:`DMMReward` (:mod:`.reward`) reads them to shape rewards, in one of the
+forms of :mod:`.shaping`, with :mod:`.replay_cache` keeping partial penalties in a replay buffer.
+"""
+
+from dmm_rl.transforms.predicates import Predicate, failure_mask, reward_below, terminated_not_truncated
+from dmm_rl.transforms.recorder import FailureRecorder
+from dmm_rl.transforms.replay_cache import CACHE_KEY
+from dmm_rl.transforms.reward import DMMReward
+from dmm_rl.transforms.shaping import SHAPINGS
+
+__all__ = [
+    "CACHE_KEY",
+    "SHAPINGS",
+    "DMMReward",
+    "FailureRecorder",
+    "Predicate",
+    "failure_mask",
+    "reward_below",
+    "terminated_not_truncated",
+]

@@ -1,0 +1,77 @@
+"""The forms a :class:`~dmm_rl.DMMReward` can give its reward term, one small strategy each.
+
+A strategy says what it asks the memory (:meth:`Shaping.queries`: ``n`` blocks of states, each with the
+actions to evaluate) and how the answers become the term added to the reward (:meth:`Shaping.term`).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dmm_rl.greedy import first_max
+
+
+class Shaping:
+    """The paper's eq. 2: ``term = -lam * P(s_t, a_t)``."""
+
+    name = "penalty"
+    needs_next_state = False
+
+    def queries(
+        self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None, int]:
+        """States ``[n B, state_dim]`` and actions ``[n B, K, action_dim]`` (None: every one-hot action) to
+        ask the memory, for flat ``states [B, state_dim]``, ``actions [B, action_dim]``."""
+        return states, actions[:, None, :], 1
+
+    def term(self, p: torch.Tensor, actions: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+        """The reward term ``[B]`` from the memory's answers ``p [n B, K]``."""
+        return -lam * p[:, 0]
+
+
+class ContrastiveShaping(Shaping):
+    """``term = -lam * (P(s_t, a_t) - min_a P(s_t, a))`` for one-hot actions: only the choice among the
+    actions of a state is steered, not the value of being in it."""
+
+    name = "contrastive"
+
+    def queries(self, states, actions, next_states):
+        return states, None, 1
+
+    def term(self, p, actions, lam):
+        n = p.shape[-1]
+        if actions.shape[-1] != n or not ((actions == 0) | (actions == 1)).all() or not actions.any(-1).all():
+            raise ValueError(f"DMMReward: 'contrastive' needs one-hot actions of {n}; got other rows.")
+        chosen = first_max(actions)  # the first 1 of a row: what a OneHot env executes
+        return -lam * (p.gather(1, chosen[:, None])[:, 0] - p.amin(-1))
+
+
+class PotentialShaping(Shaping):
+    """Potential-based shaping (Ng, Harada & Russell 1999): ``term = gamma * Phi(s_t+1) - Phi(s_t)`` with
+    ``Phi(s) = -lam * max_a P(s, a)`` over the one-hot actions. It telescopes over an episode, so the
+    optimal policy is unchanged and, as ``Phi <= 0``, ending early can only cost."""
+
+    name = "potential"
+    needs_next_state = True
+
+    def __init__(self, gamma: float) -> None:
+        self.gamma = gamma
+
+    def queries(self, states, actions, next_states):
+        if next_states is None:
+            raise ValueError("DMMReward: the 'potential' shaping needs the next states.")
+        return torch.cat([states, next_states]), None, 2
+
+    def term(self, p, actions, lam):
+        phi, next_phi = (-lam * p.amax(-1)).chunk(2)
+        return self.gamma * next_phi - phi
+
+
+SHAPINGS = ("penalty", "contrastive", "potential")
+
+
+def make_shaping(name: str, gamma: float) -> Shaping:
+    """The strategy named ``name`` (one of :data:`SHAPINGS`)."""
+    if name == "potential":
+        return PotentialShaping(gamma)
+    return ContrastiveShaping() if name == "contrastive" else Shaping()
