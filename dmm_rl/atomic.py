@@ -50,6 +50,18 @@ def torch_save(obj: Any, path: str | os.PathLike) -> None:
         torch.save(obj, f)
 
 
+def save_figure(fig, path: str | os.PathLike) -> None:
+    """Writes a matplotlib figure as a PNG and closes it."""
+    import warnings
+
+    import matplotlib.pyplot as plt
+
+    with warnings.catch_warnings(), atomic_open(path) as f:
+        warnings.simplefilter("ignore", UserWarning)  # tight_layout's complaints about small panels
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
 def fsync_dir(path: str | os.PathLike) -> None:
     """Makes a rename or a new entry in the folder ``path`` durable."""
     fd = os.open(path, os.O_RDONLY)

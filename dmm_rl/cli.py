@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
         "task's (see dmm-rl compare TASK --help).",
         add_help=True,
     )
-    cmp.add_argument("task", choices=sorted(experiments.TASKS), help="the experiment")
+    cmp.add_argument("task", choices=experiments.names(), help="the experiment")
     cmp.add_argument("options", nargs=argparse.REMAINDER, help="the task's options")
     cmp.set_defaults(run=_compare)
 

@@ -1,12 +1,11 @@
-"""DQN and DQN-DMM from TorchRL parts: one config, one training loop.
+"""DQN and DQN-DMM from TorchRL parts, read top to bottom: the config, the pieces, one training step.
 
-The two agents differ only in the transforms added: DQN-DMM puts a :class:`~dmm_rl.FailureRecorder` in the
-training env and a :class:`~dmm_rl.DMMReward` in the replay buffer (penalty at sample time, the default) or
-in the env (penalty at collection time). Everything else is TorchRL: ``QValueActor`` over an ``MLP``,
+DQN-DMM differs from DQN only in the transforms added (a :class:`~dmm_rl.FailureRecorder` in the training
+env; a :class:`~dmm_rl.DMMReward` in the replay buffer, the default, or in the env) and, for failure-aware
+exploration, its exploration module. Everything else is TorchRL: ``QValueActor`` over an ``MLP``,
 ``EGreedyModule``, ``Collector``, ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``DQNLoss``,
-``HardUpdate``, ``Adam`` and a ``CSVLogger``. A :class:`Trainer` holds the pieces and the loop; with
-``checkpoint_every`` it saves crash-safe checkpoints (:mod:`dmm_rl.checkpoint`), and
-``train(..., resume=DIR)`` continues a run from one, bit for bit on CPU.
+``HardUpdate`` and ``Adam``. The run around the algorithm (evaluation schedule, logs, checkpoints) is
+:mod:`dmm_rl.training` and :mod:`dmm_rl.checkpointer`; :func:`train` puts them together.
 """
 
 from __future__ import annotations
@@ -14,54 +13,46 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import statistics
-import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, GymEnv, RewardSum, TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
-from torchrl.record.loggers.csv import CSVLogger
-from tqdm.auto import tqdm
 
 from dmm_rl import checkpoint
 from dmm_rl.checkpoint import CheckpointError
+from dmm_rl.checkpointer import Checkpointer
 from dmm_rl.exploration import FailureAwareEGreedy
 from dmm_rl.greedy import FirstMaxQValueActor
 from dmm_rl.memory import FailureMemory
-from dmm_rl.transforms import (
-    SHAPINGS,
-    DMMReward,
-    FailureRecorder,
-    Predicate,
-    terminated_not_truncated,
-)
+from dmm_rl.training import Trainer, TrainResult, evaluate
+from dmm_rl.transforms import SHAPINGS, DMMReward, FailureRecorder, Predicate, terminated_not_truncated
 
+__all__ = ["DMMConfig", "DQN", "DQNConfig", "TrainResult", "Trainer", "evaluate", "make_trainer", "train"]
 EnvFactory = Callable[[], EnvBase]
+
+
+def option(default, **kwargs):
+    """A run option: how a run is watched and kept, not what it computes (left out of its fingerprint)."""
+    return field(default=default, metadata={"option": True}, **kwargs)
 
 
 @dataclass
 class DMMConfig:
-    """The failure memory and penalty of DQN-DMM.
+    """The failure memory and penalty of DQN-DMM; the defaults are the bounded variant.
 
-    The defaults are the bounded variant that cannot fall into the early-termination trap on a task with a
-    reward of +1 per step (CartPole): ``P = max_i k_i`` lies in [0, 1], so with ``lam < 1`` every shaped
-    reward stays above ``1 - lam > 0`` and ending an episode never pays. ``aggregate="sum"`` is the paper's.
-
-    The variants: ``shaping`` picks the reward's form (:class:`~dmm_rl.DMMReward`: the paper's penalty, the
-    action-contrastive one or potential-based shaping; ``lam=0`` shapes nothing); ``explore_beta`` replaces
-    epsilon-greedy's uniform exploratory draw by the failure-aware one
-    (:class:`~dmm_rl.exploration.FailureAwareEGreedy`); ``steps_before`` and ``decay`` record the steps
-    before each failure too, discounted (:class:`~dmm_rl.FailureRecorder`); ``initial_memory`` warm-starts
-    the memory.
+    ``P = max_i k_i`` lies in [0, 1], so on a task with a reward of +1 a step (CartPole) every shaped reward
+    stays above ``1 - lam > 0`` for ``lam < 1``, and ending an episode early never pays; ``aggregate="sum"``
+    is the paper's. ``shaping`` picks the reward's form (:class:`~dmm_rl.DMMReward`; ``lam=0`` shapes
+    nothing), ``explore_beta`` the failure-aware exploration, ``steps_before``/``decay`` what the recorder
+    adds per failure, ``initial_memory`` a saved memory to start from.
     """
 
     sigma: float = 0.3  # in units of the scaled state
@@ -73,7 +64,7 @@ class DMMConfig:
     state_scale: tuple[float, ...] | None = None  # None: raw distance (paper)
     capacity: int = 100_000  # ring buffer size
     penalty_at: str = "sample"  # "sample": in the replay buffer; "collect": in the env
-    predicate: Predicate | None = None  # what a failure is; None: terminated and not truncated
+    predicate: Predicate | None = None  # what the recorder records; None: the run's failure predicate
     steps_before: int = 1  # record the failing step and the steps_before - 1 before it
     decay: float = 1.0  # the weight of the step j back: decay ** j
     initial_memory: str | None = None  # a saved FailureMemory to start from (earlier runs, imported logs)
@@ -88,20 +79,16 @@ class DMMConfig:
                 f"DMMConfig: need lam >= 0 and a finite explore_beta, got {self.lam}, {self.explore_beta}."
             )
 
-    @property
-    def shapes_reward(self) -> bool:
-        """Whether a DMMReward shapes the reward (``lam > 0``)."""
-        return self.lam > 0
-
 
 @dataclass
 class DQNConfig:
     """Everything a run needs. The defaults are SB3 rl-zoo's tuned CartPole-v1 DQN, translated by what the
-    settings do (SB3 refreshes its target once per training block of 128 gradient steps)."""
+    settings do (SB3 refreshes its target once per training block of 128 gradient steps). Fields made with
+    :func:`option` only say how the run is watched and kept."""
 
     env_id: str = "CartPole-v1"  # a gymnasium id, used when train() gets no env factory
     seed: int = 0
-    max_frames: int = 50_000  # env steps of training at most
+    max_frames: int = option(50_000)  # env steps of training at most (a run may be extended)
     hidden: tuple[int, ...] = (256, 256)  # MLP hidden sizes (the paper: 512, 256)
     lr: float = 2.3e-3
     batch_size: int = 64
@@ -121,15 +108,16 @@ class DQNConfig:
     eval_episodes: int = 5
     target_return: float | None = 475.0  # stop when the greedy eval mean reaches it; None: never
     test_episodes: int = 10  # the paper's final greedy test
+    failure: Predicate = terminated_not_truncated  # what a training failure is: the run counts them
     dmm: DMMConfig | None = None  # None: plain DQN
     name: str | None = None  # the agent's name in results; default "dqn" or "dmm"
-    log_dir: str | None = "results/logs"  # CSV logs; None: no logging
-    exp_name: str | None = None  # default: "<agent>_seed<seed>"
-    progress: bool = True
     num_threads: int = 1  # torch threads: small nets run fastest on one, and seeds run in parallel
-    checkpoint_every: int | None = None  # env steps between checkpoints (and one at the end); None: none
-    checkpoint_dir: str | None = None  # this run's checkpoint root; default "results/checkpoints/<run_name>"
-    keep_checkpoints: int = 1  # complete checkpoints kept on disk, the newest ones
+    log_dir: str | None = option("results/logs")  # CSV logs; None: no logging
+    exp_name: str | None = option(None)  # default: "<agent>_seed<seed>"
+    progress: bool = option(True)
+    checkpoint_every: int | None = option(None)  # env steps between checkpoints (and one at the end)
+    checkpoint_dir: str | None = option(None)  # default "results/checkpoints/<run_name>"
+    keep_checkpoints: int = option(1)  # complete checkpoints kept on disk, the newest ones
 
     @property
     def agent(self) -> str:
@@ -163,10 +151,9 @@ class DQNConfig:
             "num_threads",
             "keep_checkpoints",
         )
-        optional = ("checkpoint_every",)
-        for name in positive + optional:
+        for name in positive + ("checkpoint_every",):
             value = getattr(self, name)
-            if value is None and name in optional:
+            if value is None and name == "checkpoint_every":
                 continue
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"DQNConfig: {name} must be a positive int, got {value!r}.")
@@ -176,35 +163,31 @@ class DQNConfig:
             )
         if not (0 < self.gamma <= 1) or not (self.lr > 0):
             raise ValueError(f"DQNConfig: need 0 < gamma <= 1 and lr > 0, got {self.gamma}, {self.lr}.")
+        if not callable(self.failure):
+            raise ValueError(f"DQNConfig: failure must be a predicate (callable), got {self.failure!r}.")
 
 
-@dataclass
-class TrainResult:
-    """What a run measured. ``frames_to_solve`` is None when the target return was never reached."""
+def fingerprint(config: DQNConfig) -> dict:
+    """The settings that make a run what it is, JSON-ready (callables by name); a checkpoint can only be
+    continued with the same ones. :func:`option` fields are left out."""
 
-    agent: str
-    seed: int
-    frames: int
-    frames_to_solve: int | None
-    eval_history: list[tuple[int, float]] = field(default_factory=list)  # (frames, greedy mean return)
-    train_episodes: list[tuple[int, float]] = field(default_factory=list)  # (frames at end, env return)
-    test_returns: list[float] = field(default_factory=list)
-    failures: int = 0  # terminated-not-truncated episodes met in training
-    losses: list[float] = field(default_factory=list)  # mean loss per training block
-    wall_time_s: float = 0.0  # training and periodic evaluation
-    env_steps_per_s: float = 0.0  # training throughput: frames per second of collection and updates
-    actor: torch.nn.Module | None = field(default=None, repr=False)
-    memory: FailureMemory | None = field(default=None, repr=False)
+    def plain(value):
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        if callable(value):
+            return f"{getattr(value, '__module__', '?')}.{getattr(value, '__name__', type(value).__name__)}"
+        return value
 
-    def to_dict(self) -> dict:
-        """A JSON-ready dict (without the actor and memory modules)."""
-        return {
-            f.name: getattr(self, f.name)
-            for f in dataclasses.fields(self)
-            if f.name not in ("actor", "memory")
-        }
+    return {
+        f.name: plain(getattr(config, f.name))
+        for f in dataclasses.fields(config)
+        if not f.metadata.get("option")
+    }
 
 
+# -- the pieces ---------------------------------------------------------------------------------------------
 def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
     """A failure memory sized for ``env``'s observation and action encodings, holding the points of
     ``dmm.initial_memory`` if given (with this config's kernel settings, not the file's)."""
@@ -224,18 +207,16 @@ def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
     return FailureMemory(**dims, **kernel)
 
 
-def make_training_env(
-    base: EnvBase, dmm: DMMConfig | None, memory: FailureMemory | None, gamma: float = 0.99
-) -> TransformedEnv:
+def make_training_env(base: EnvBase, config: DQNConfig, memory: FailureMemory | None) -> TransformedEnv:
     """``base`` with the env return tracked (RewardSum, before any penalty) and, for DQN-DMM, the recorder
     (and the reward transform when the penalty is computed at collection time)."""
+    dmm = config.dmm
     transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
     if dmm is not None:
-        transforms.append(
-            FailureRecorder(memory, dmm.predicate, steps_before=dmm.steps_before, decay=dmm.decay)
-        )
-        if dmm.penalty_at == "collect" and dmm.shapes_reward:
-            transforms.append(make_reward_transform(dmm, memory, gamma))
+        predicate = dmm.predicate or config.failure
+        transforms.append(FailureRecorder(memory, predicate, steps_before=dmm.steps_before, decay=dmm.decay))
+        if dmm.penalty_at == "collect" and dmm.lam > 0:
+            transforms.append(make_reward_transform(dmm, memory, config.gamma))
     return TransformedEnv(base, Compose(*transforms))
 
 
@@ -265,47 +246,19 @@ def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> FirstMaxQValueActor:
     return FirstMaxQValueActor(net, in_keys=["observation"], spec=env.action_spec)
 
 
-@torch.no_grad()
-def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int = 100_000) -> list[float]:
-    """Returns of greedy episodes: ``episodes`` rollouts, each giving one return per sub-env of a batched env
-    (a batched eval env runs until its first sub-env is done, so give its sub-envs one episode length)."""
-    returns = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            rollout = env.rollout(max_steps, actor, break_when_any_done=True)
-            returns += rollout["next", "reward"].sum(dim=rollout.ndim - 1).flatten().tolist()
-    return returns
-
-
-class Trainer:
-    """One run of DQN or DQN-DMM: its pieces, built in order, and the training loop over them.
-
-    :meth:`state_dict` / :meth:`load_state_dict` hold everything the loop needs to continue bit for bit on
-    CPU except the replay buffer's contents; :meth:`save_checkpoint` / :meth:`load_checkpoint` put both (the
-    buffer with TorchRL's ``dumps`` / ``loads``) in a crash-safe checkpoint folder
-    (:mod:`dmm_rl.checkpoint`). :func:`train` is the entry point; call :meth:`close` when done.
+class DQN:
+    """DQN or DQN-DMM: its pieces, built in order, and :meth:`learn`, one training step.
 
     Args:
         config: the run's settings.
-        make_env: builds a fresh, untransformed env with an ``"observation"`` key and a one-hot action;
-            default ``GymEnv(config.env_id)``.
-        make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
+        base_env: a fresh, seeded, untransformed env with an ``"observation"`` key and a one-hot action.
     """
 
-    def __init__(
-        self, config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
-    ) -> None:
+    def __init__(self, config: DQNConfig, base_env: EnvBase) -> None:
         self.config = c = config
-        torch.manual_seed(c.seed)
-        self._threads = torch.get_num_threads()
-        torch.set_num_threads(c.num_threads)
-        make_env = make_env or (lambda: GymEnv(c.env_id))
-        self.base_env, self.eval_env = make_env(), (make_eval_env or make_env)()
-        self.base_env.set_seed(c.seed)
-        self.eval_env.set_seed(c.seed + 10_000)
-        self.memory = make_memory(c.dmm, self.base_env) if c.dmm is not None else None
-        self.env = make_training_env(self.base_env, c.dmm, self.memory, c.gamma)
-
+        self.base_env = base_env
+        self.memory = make_memory(c.dmm, base_env) if c.dmm is not None else None
+        self.env = make_training_env(base_env, c, self.memory)
         self.actor = make_actor(self.env, c.hidden)
         self.explore = make_exploration(c, self.env.action_spec, self.memory)
         # the failure-aware exploration draws the initial random frames itself
@@ -323,7 +276,7 @@ class Trainer:
         # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once a block.
         block_size = c.batch_size * c.updates_per_batch
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.buffer_size), batch_size=block_size)
-        if c.dmm is not None and c.dmm.penalty_at == "sample" and c.dmm.shapes_reward:
+        if c.dmm is not None and c.dmm.penalty_at == "sample" and c.dmm.lam > 0:
             self.buffer.append_transform(make_reward_transform(c.dmm, self.memory, c.gamma))
         self.loss = DQNLoss(
             self.actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
@@ -332,116 +285,44 @@ class Trainer:
         # torchrl >= 0.15: HardUpdate copies every `value_network_update_interval` step() calls
         self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
-        self.logger = CSVLogger(c.run_name, log_dir=c.log_dir) if c.log_dir else None
 
-        self.result = TrainResult(agent=c.agent, seed=c.seed, frames=0, frames_to_solve=None)
-        self.next_eval, self.next_checkpoint = c.eval_every, c.checkpoint_every
-        self.eval_time = self.checkpoint_time = 0.0  # seconds, left out of the throughput
-        if c.checkpoint_every is not None:  # fail now rather than at the first save
-            try:
-                for env in (self.base_env, self.eval_env):
-                    checkpoint.check_env_state(env)
-            except CheckpointError:
-                self.close()
-                raise
-
-    def run(self) -> TrainResult:
-        """Trains until the greedy target or ``max_frames`` (from where a loaded checkpoint left off), saving
-        checkpoints on the way when ``config.checkpoint_every`` is set, then runs the final greedy test."""
-        c, result, memory, loss, optim = self.config, self.result, self.memory, self.loss, self.optim
-        bar = tqdm(
-            total=c.max_frames,
-            initial=result.frames,
-            desc=c.run_name,
-            unit="frame",
-            leave=False,
-            disable=not c.progress,
-        )
-        start = time.perf_counter() - result.wall_time_s  # a resumed run goes on counting its time
-        try:
-            for data in () if self.finished else self.collector:
-                data = data.reshape(-1)
-                self.buffer.extend(data)
-                result.frames += data.numel()
-                self.explore.step(data.numel())
-                done = data["next", "done"].squeeze(-1)
-                for ret in data["next", "episode_reward"][done].flatten().tolist():
-                    result.train_episodes.append((result.frames, ret))
-                    self._log("train/episode_return", ret)
-                result.failures += int(terminated_not_truncated(data).sum())
-
-                if result.frames >= c.learning_starts:
-                    block_loss, samples = 0.0, self.buffer.sample()
-                    if "env_reward" in samples["next"].keys():  # the mean shaping the block trained on
-                        shaping = samples["next", "reward"] - samples["next", "env_reward"]
-                        self._log("dmm/mean_shaping", float(shaping.mean()))
-                    for batch in samples.split(c.batch_size):
-                        loss_value = loss(batch)["loss"]
-                        optim.zero_grad(set_to_none=True)
-                        loss_value.backward()
-                        torch.nn.utils.clip_grad_norm_(loss.parameters(), c.grad_clip)
-                        optim.step()
-                        self.target_updater.step()
-                        block_loss += loss_value.detach()
-                    result.losses.append(float(block_loss) / c.updates_per_batch)
-                    self._log("train/loss", result.losses[-1])
-                self._log("train/epsilon", float(self.explore.eps))
-                if memory is not None:
-                    self._log("dmm/failures_in_memory", len(memory))
-
-                bar.update(data.numel())
-                if result.frames >= self.next_eval:
-                    self.next_eval += c.eval_every
-                    eval_start = time.perf_counter()
-                    mean_return = statistics.fmean(evaluate(self.eval_env, self.actor, c.eval_episodes))
-                    self.eval_time += time.perf_counter() - eval_start
-                    result.eval_history.append((result.frames, mean_return))
-                    self._log("eval/return", mean_return)
-                    bar.set_postfix(eval=f"{mean_return:.0f}", failures=result.failures)
-                    if c.target_return is not None and mean_return >= c.target_return:
-                        result.frames_to_solve = result.frames
-
-                result.wall_time_s = time.perf_counter() - start
-                due = c.checkpoint_every is not None and result.frames >= self.next_checkpoint
-                if due or (c.checkpoint_every is not None and self.finished):
-                    while self.next_checkpoint <= result.frames:
-                        self.next_checkpoint += c.checkpoint_every
-                    save_start = time.perf_counter()
-                    self.save_checkpoint()
-                    self.checkpoint_time += time.perf_counter() - save_start
-                if self.finished:
-                    break
-            result.wall_time_s = time.perf_counter() - start
-            busy = result.wall_time_s - self.eval_time - self.checkpoint_time
-            result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
-            result.test_returns = evaluate(self.eval_env, self.actor, c.test_episodes)
-        finally:
-            bar.close()
-        result.actor, result.memory = self.actor, self.memory
-        return result
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        """Stores a collected batch and, once ``frames >= learning_starts``, trains one block of
+        ``updates_per_batch`` gradient steps on it; returns what to log."""
+        c = self.config
+        self.buffer.extend(data)
+        self.explore.step(data.numel())
+        logs = {}
+        if frames >= c.learning_starts:
+            block_loss, samples = 0.0, self.buffer.sample()
+            if "env_reward" in samples["next"].keys():  # the mean shaping the block trained on
+                shaping = samples["next", "reward"] - samples["next", "env_reward"]
+                logs["dmm/mean_shaping"] = float(shaping.mean())
+            for batch in samples.split(c.batch_size):
+                loss_value = self.loss(batch)["loss"]
+                self.optim.zero_grad(set_to_none=True)
+                loss_value.backward()
+                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.grad_clip)
+                self.optim.step()
+                self.target_updater.step()
+                block_loss += loss_value.detach()
+            logs["train/loss"] = float(block_loss) / c.updates_per_batch
+        logs["train/epsilon"] = float(self.explore.eps)
+        if self.memory is not None:
+            logs["dmm/failures_in_memory"] = len(self.memory)
+        return logs
 
     @property
-    def finished(self) -> bool:
-        """Training is over: the target was reached, or ``max_frames`` were collected."""
-        return self.result.frames_to_solve is not None or self.result.frames >= self.config.max_frames
+    def dims(self) -> dict:
+        return {
+            "observation": int(self.env.observation_spec["observation"].shape[-1]),
+            "action": int(self.env.action_spec.shape[-1]),
+        }
 
-    def close(self) -> None:
-        """Stops the collector, closes the eval env and gives back torch's thread count."""
-        self.collector.shutdown()
-        self.eval_env.close()
-        torch.set_num_threads(self._threads)
-
-    def _log(self, name: str, value: float) -> None:
-        if self.logger is not None:
-            self.logger.log_scalar(name, value, step=self.result.frames)
-
-    # -- state ----------------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """The run's state as tensors, numbers, strings and bytes: Q-network and target network (the loss),
-        optimizer, exploration (eps), target-update counter, failure memory, the collector's counters and its
-        carrier (the current observation and episode sums), both envs' internal state (see
-        :func:`dmm_rl.checkpoint.env_state`), the loop's counters and results, the CSV logs' lengths and the
-        global RNG states. The replay buffer's contents are not in it (:meth:`save_checkpoint` adds them)."""
+        """Everything but the replay buffer's contents: Q-network and target network (the loss), optimizer,
+        exploration, target-update counter, memory, the collector's counters and current observation, and
+        the training env's internal state (:func:`dmm_rl.checkpoint.env_state`)."""
         collector = self.collector.state_dict()
         for key in ("policy_state_dict", "env_state_dict"):  # the actor and the memory are saved on their own
             collector.pop(key, None)
@@ -452,22 +333,13 @@ class Trainer:
             "target_updater": {"counter": self.target_updater.counter},
             "memory": self.memory.state_dict() if self.memory is not None else None,
             "collector": dict(collector),
+            # TorchRL keeps the collector's current observation (and episode sums) in the private
+            # `_carrier`, which its state_dict does not hold
             "carrier": self.collector._carrier.to_dict(),
             "env": {"state": checkpoint.env_state(self.base_env), "module": self.base_env.state_dict()},
-            "eval_env": {"state": checkpoint.env_state(self.eval_env), "module": self.eval_env.state_dict()},
-            "loop": {
-                "next_eval": self.next_eval,
-                "next_checkpoint": self.next_checkpoint,
-                "eval_time": self.eval_time,
-                "checkpoint_time": self.checkpoint_time,
-            },
-            "result": self.result.to_dict(),
-            "logs": self._log_lengths(),
-            "rng": checkpoint.rng_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Restores :meth:`state_dict` into this trainer (built with the same config and env factories)."""
         self.loss.load_state_dict(state["loss"])
         self.optim.load_state_dict(state["optim"])
         self.explore.load_state_dict(state["explore"])
@@ -476,113 +348,37 @@ class Trainer:
             self.memory.load_state_dict(state["memory"])
         self.collector.load_state_dict(state["collector"], strict=False)
         self.collector._carrier.update(state["carrier"])
-        for env, saved in ((self.base_env, state["env"]), (self.eval_env, state["eval_env"])):
-            env.load_state_dict(saved["module"])
-            checkpoint.load_env_state(env, saved["state"])
-        loop = state["loop"]
-        self.next_eval, self.next_checkpoint = loop["next_eval"], loop["next_checkpoint"]
-        self.eval_time, self.checkpoint_time = loop["eval_time"], loop["checkpoint_time"]
-        for name, value in state["result"].items():
-            setattr(self.result, name, value)
-        self._cut_logs(state["logs"])
-        checkpoint.set_rng_state(state["rng"])
-
-    def save_checkpoint(self) -> Path:
-        """Writes ``<checkpoint_root>/ckpt-<frames>`` atomically and points ``latest`` at it (keeping
-        ``config.keep_checkpoints``); returns its folder."""
-        for file in self._log_lengths():  # the logs' lengths in the checkpoint must be on disk too
-            with open(self._log_dir() / file, "rb") as f:
-                os.fsync(f.fileno())
-
-        def write(folder: Path) -> None:
-            checkpoint.save_torch(self.state_dict(), folder / "state.pt")
-            if len(self.buffer):
-                self.buffer.dumps(folder / "buffer")
-
-        meta = {"frames": self.result.frames, "dims": self._dims(), "config": fingerprint(self.config)}
-        root, keep = self.config.checkpoint_root, self.config.keep_checkpoints
-        return checkpoint.save(root, self.result.frames, write, meta, keep=keep)
-
-    def load_checkpoint(self, path: str | os.PathLike) -> Path:
-        """Continues from a checkpoint: ``path`` is a checkpoint folder or a root with a ``latest`` pointer.
-
-        Checks the files (sizes, checksums, format version), then the env's dims and the settings; raises a
-        :class:`~dmm_rl.checkpoint.CheckpointError` naming the file when any does not fit. Returns the folder.
-        """
-        folder, manifest = checkpoint.open_checkpoint(path)
-        where, meta = folder / checkpoint.MANIFEST, manifest["meta"]
-        if meta.get("dims") != self._dims():
-            raise CheckpointError(
-                f"{where}: saved for an env with dims {meta.get('dims')}, this run's env has {self._dims()}."
-            )
-        saved, mine = meta.get("config", {}), fingerprint(self.config)
-        changed = sorted(k for k in saved.keys() | mine.keys() if saved.get(k) != mine.get(k))
-        if changed:
-            diff = "; ".join(f"{k}: saved {saved.get(k)!r}, now {mine.get(k)!r}" for k in changed)
-            raise CheckpointError(f"{where}: saved with other settings ({diff}).")
-        state_file = folder / "state.pt"
-        state = checkpoint.load_torch(state_file)
-        try:
-            if (folder / "buffer").is_dir():
-                self.buffer.loads(folder / "buffer")
-            self.load_state_dict(state)
-        except CheckpointError:
-            raise
-        except Exception as err:  # noqa: BLE001 - a file that passed its checksum but does not fit this run
-            reason = f"{type(err).__name__}: {err}"
-            raise CheckpointError(f"{state_file}: does not fit this run ({reason}).") from None
-        return folder
-
-    def start_logs_empty(self) -> None:
-        """Removes this run's old CSV scalar logs, so that they hold this run's lines only."""
-        self._cut_logs({})
-
-    def _dims(self) -> dict:
-        return {
-            "observation": int(self.env.observation_spec["observation"].shape[-1]),
-            "action": int(self.env.action_spec.shape[-1]),
-        }
-
-    def _log_dir(self) -> Path:
-        return Path(self.logger.experiment.log_dir) / "scalars"
-
-    def _log_lengths(self) -> dict[str, int]:
-        """Bytes in each CSV scalar log of this run (every line is flushed as it is logged)."""
-        if self.logger is None:
-            return {}
-        folder = self._log_dir()
-        return {p.relative_to(folder).as_posix(): p.stat().st_size for p in sorted(folder.rglob("*.csv"))}
-
-    def _cut_logs(self, lengths: dict[str, int]) -> None:
-        """Cuts each CSV log back to ``lengths`` (and removes those not in it): the lines logged after a
-        checkpoint are logged again by the resumed run, so they must not stay twice."""
-        for name, size in self._log_lengths().items():
-            path = self._log_dir() / name
-            if name not in lengths:
-                path.unlink()
-            elif size < lengths[name]:
-                message = f"{path}: {size} bytes, shorter than the {lengths[name]} at the checkpoint."
-                warnings.warn(message, stacklevel=2)
-            else:
-                os.truncate(path, lengths[name])
+        self.base_env.load_state_dict(state["env"]["module"])
+        checkpoint.load_env_state(self.base_env, state["env"]["state"])
 
 
-def fingerprint(config: DQNConfig) -> dict:
-    """The settings that make a run what it is, JSON-ready (callables by name); a checkpoint can only be
-    continued with the same ones. ``max_frames`` (a run may be extended), progress and checkpoint options
-    are left out."""
-    free = ("max_frames", "progress", "checkpoint_every", "checkpoint_dir", "keep_checkpoints")
+# -- a run --------------------------------------------------------------------------------------------------
+def make_trainer(
+    config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
+) -> Trainer:
+    """A run of ``config``, built and seeded: torch's seed, both envs (training ``seed``, evaluation
+    ``seed + 10_000``), the :class:`DQN` and its :class:`~dmm_rl.training.Trainer`, with a
+    :class:`~dmm_rl.checkpointer.Checkpointer` at ``config.checkpoint_root``. Call ``close()`` when done.
 
-    def plain(value):
-        if dataclasses.is_dataclass(value):
-            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-        if isinstance(value, (list, tuple)):
-            return [plain(v) for v in value]
-        if callable(value):
-            return f"{getattr(value, '__module__', '?')}.{getattr(value, '__name__', type(value).__name__)}"
-        return value
-
-    return {k: v for k, v in plain(config).items() if k not in free}
+    Args:
+        config: the run's settings.
+        make_env: builds a fresh, untransformed env with an ``"observation"`` key and a one-hot action;
+            default ``GymEnv(config.env_id)``.
+        make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
+    """
+    torch.manual_seed(config.seed)
+    make_env = make_env or (lambda: GymEnv(config.env_id))
+    base_env, eval_env = make_env(), (make_eval_env or make_env)()
+    base_env.set_seed(config.seed)
+    eval_env.set_seed(config.seed + 10_000)
+    trainer = Trainer(config, DQN(config, base_env), eval_env)
+    try:
+        meta = {"dims": trainer.agent.dims, "config": fingerprint(config)}
+        Checkpointer(trainer, config.checkpoint_root, meta, keep=config.keep_checkpoints)
+    except CheckpointError:
+        trainer.close()
+        raise
+    return trainer
 
 
 def train(
@@ -595,17 +391,15 @@ def train(
 
     Args:
         config: the run's settings.
-        make_env: builds a fresh, untransformed env with an ``"observation"`` key and a one-hot action;
-            default ``GymEnv(config.env_id)``.
-        make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
+        make_env, make_eval_env: the env factories (see :func:`make_trainer`).
         resume: a checkpoint folder, or a run's checkpoint root (its ``latest``), to continue from; the
             result is the one the run would have given uninterrupted. None starts afresh, which a run with
             ``checkpoint_every`` refuses over an existing checkpoint (and its CSV logs start empty).
     """
-    trainer = Trainer(config, make_env, make_eval_env)
+    trainer = make_trainer(config, make_env, make_eval_env)
     try:
         if resume is not None:
-            trainer.load_checkpoint(resume)
+            trainer.checkpointer.load(resume)
         elif config.checkpoint_every is not None:
             found = checkpoint.latest(config.checkpoint_root)
             if found is not None:
@@ -613,7 +407,7 @@ def train(
                     f"{found}: a checkpoint of this run exists; continue it with resume="
                     f"{str(config.checkpoint_root)!r} (a recipe: --resume DIR), or remove it to start afresh."
                 )
-            trainer.start_logs_empty()
+            trainer.checkpointer.cut_logs({})
         return trainer.run()
     finally:
         trainer.close()

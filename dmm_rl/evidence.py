@@ -1,9 +1,8 @@
 """The evidence of a comparison: per-run measures, IQM with stratified-bootstrap CIs, the probability of
 improvement over the baseline, and the figures (:mod:`dmm_rl.stats` does the statistics).
 
-A :class:`Protocol` says how a task's runs are judged: the solve threshold of the greedy evaluation, the
-budget of env steps (where unsolved runs are censored), and how many failures a training episode held
-(so that cumulative failures can be drawn against env steps). Each run gives (:func:`run_measures`):
+A :class:`Protocol` says how a task's runs are judged: the solve threshold of the greedy evaluation and the
+budget of env steps (where unsolved runs are censored). Each run gives (:func:`run_measures`):
 
 * ``steps_to_solve``: frames of the first greedy evaluation at the threshold, censored at the budget;
 * ``steps_until_stays_solved``: frames from which every later evaluation within the budget stays at it;
@@ -19,15 +18,14 @@ baseline's (lower steps and failures, higher AUC and test return are better).
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dmm_rl import atomic, stats
-from dmm_rl.dqn import TrainResult
+from dmm_rl.training import TrainResult
 
 MEASURES = ("steps_to_solve", "steps_until_stays_solved", "auc", "test", "failures")
 LOWER_IS_BETTER = {"steps_to_solve": True, "steps_until_stays_solved": True, "failures": True}
@@ -40,17 +38,22 @@ class Protocol:
     Args:
         threshold: the greedy evaluation mean that counts as solved.
         budget: env steps per run; unsolved runs are censored here.
-        episode_failures: the number of failures in a training episode, from its env return; None when
-            only the run's total ``failures`` is known (then no cumulative-failure curve is drawn).
         baseline: the agent that the others are compared with.
         task: the :mod:`dmm_rl.experiments` task it belongs to (so a saved comparison can be judged again).
     """
 
     threshold: float
     budget: int
-    episode_failures: Callable[[float], int] | None = None
     baseline: str = "dqn"
     task: str | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "task": self.task,
+            "threshold": self.threshold,
+            "budget": self.budget,
+            "baseline": self.baseline,
+        }
 
 
 def run_measures(run: TrainResult, protocol: Protocol) -> dict:
@@ -127,13 +130,11 @@ def _band(curves: np.ndarray, resamples: int = 2000) -> tuple[np.ndarray, np.nda
     return curves.mean(0), low, high
 
 
-def _failure_curve(
-    run: TrainResult, grid: np.ndarray, episode_failures: Callable[[float], int]
-) -> np.ndarray:
-    """The failures met in training up to each frame of ``grid``."""
-    ends = [frames for frames, _ in run.train_episodes]
-    cumulative = np.cumsum([episode_failures(ret) for _, ret in run.train_episodes])
-    return stats.step_curve(list(zip(ends, cumulative)), grid)
+def _failure_curve(run: TrainResult, grid: np.ndarray) -> np.ndarray:
+    """The failures met in training up to each frame of ``grid`` (NaN for a run that kept no history)."""
+    if not run.failure_history:
+        return np.full(len(grid), np.nan)
+    return stats.step_curve(run.failure_history, grid)
 
 
 def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str | Path, title: str) -> None:
@@ -150,8 +151,7 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
     agents = list(dict.fromkeys(r.agent for r in results))
     colors = dict(zip(agents, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
     grid = np.linspace(0, protocol.budget, 251)
-    panels = 4 if protocol.episode_failures is not None else 3
-    fig, axes = plt.subplots(1, panels, figsize=(5 * panels, 4.2))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.2))
     ax_eval, ax_test, ax_bar = axes[0], axes[-2], axes[-1]
     rows = measure_rows(results, protocol)
     for agent in agents:
@@ -160,11 +160,9 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
         mean, low, high = _band(np.stack([stats.step_curve(r.eval_history, grid) for r in runs]))
         ax_eval.plot(grid, mean, color=color, label=f"{agent} ({len(runs)} seeds)")
         ax_eval.fill_between(grid, low, high, color=color, alpha=0.15)
-        if protocol.episode_failures is not None:
-            curves = np.stack([_failure_curve(r, grid, protocol.episode_failures) for r in runs])
-            mean, low, high = _band(curves)
-            axes[1].plot(grid, mean, color=color)
-            axes[1].fill_between(grid, low, high, color=color, alpha=0.15)
+        mean, low, high = _band(np.stack([_failure_curve(r, grid) for r in runs]))
+        axes[1].plot(grid, mean, color=color)
+        axes[1].fill_between(grid, low, high, color=color, alpha=0.15)
     thousands = matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0")
     for ax in (ax_eval, *axes[1:-2]):
         ax.xaxis.set_major_formatter(thousands)
@@ -172,8 +170,7 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
     ax_eval.axhline(protocol.threshold, color="grey", ls=":", lw=1)
     ax_eval.set(title="greedy evaluation return", xlabel="env steps", ylabel="return")
     ax_eval.legend(fontsize=8)
-    if protocol.episode_failures is not None:
-        axes[1].set(title="cumulative training failures", xlabel="env steps", ylabel="failures")
+    axes[1].set(title="cumulative training failures", xlabel="env steps", ylabel="failures")
 
     positions = np.arange(len(agents))
     for i, agent in enumerate(agents):
@@ -204,7 +201,4 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
     ax_bar.set_xticklabels(agents, rotation=30, ha="right")
     fig.suptitle(title)
     fig.tight_layout()
-    with warnings.catch_warnings(), atomic.atomic_open(Path(path)) as f:
-        warnings.simplefilter("ignore", UserWarning)
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
+    atomic.save_figure(fig, path)

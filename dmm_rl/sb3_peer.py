@@ -2,7 +2,7 @@
 
 :func:`train_sb3` takes the :class:`~dmm_rl.dqn.DQNConfig` our DQN takes (its defaults are SB3 rl-zoo's tuned
 CartPole-v1 DQN), builds SB3's ``DQN("MlpPolicy", ...)`` with the same settings (:func:`sb3_kwargs`) and
-returns a :class:`~dmm_rl.dqn.TrainResult` measured as :class:`~dmm_rl.dqn.Trainer` measures one:
+returns a :class:`~dmm_rl.dqn.TrainResult` measured as :class:`~dmm_rl.training.Trainer` measures one:
 
 * every training block is ``frames_per_batch`` env steps then ``updates_per_batch`` gradient steps (SB3's
   ``train_freq`` / ``gradient_steps``); after each block, when ``eval_every`` more env steps are done, a
@@ -32,7 +32,9 @@ import torch
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
-from dmm_rl.dqn import DQNConfig, EnvFactory, TrainResult
+from dmm_rl.dqn import DQNConfig, EnvFactory
+from dmm_rl.training import TrainResult
+from dmm_rl.transforms import terminated_not_truncated
 
 RL_ZOO_TARGET_UPDATE_INTERVAL = 10  # rl-zoo's CartPole-v1 value, in env steps: one refresh per 256-step block
 _EPISODE = "dmm_rl_episode"  # info key of a finished episode: (env return, terminated, truncated)
@@ -101,6 +103,11 @@ def check_config(config: DQNConfig) -> None:
         )
     if config.checkpoint_every is not None:
         raise ValueError("sb3_peer: the SB3 peer does not checkpoint; config.checkpoint_every must be None.")
+    if config.failure is not terminated_not_truncated:
+        raise ValueError(
+            "sb3_peer: the SB3 peer counts terminated episodes as failures; config.failure must be "
+            "terminated_not_truncated."
+        )
     sb3_target_update_interval(config)
 
 
@@ -228,7 +235,7 @@ def _sb3_classes() -> tuple[type, type]:
             return super().collect_rollouts(*args, **kwargs)
 
     class Measure(BaseCallback):
-        """Measures a run as :class:`dmm_rl.dqn.Trainer` does (see the module docstring)."""
+        """Measures a run as :class:`dmm_rl.training.Trainer` does (see the module docstring)."""
 
         def __init__(self, config: DQNConfig, model, eval_env: gymnasium.Env, logger, bar) -> None:
             super().__init__()
@@ -264,6 +271,7 @@ def _sb3_classes() -> tuple[type, type]:
                 return
             self.bar.update(frames - result.frames)
             result.frames = frames
+            result.failure_history.append((frames, result.failures))
             if model._n_updates > self.updates:
                 self.updates = model._n_updates
                 result.losses.append(float(model.logger.name_to_value["train/loss"]))

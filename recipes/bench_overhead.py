@@ -32,7 +32,7 @@ from torchrl.envs import EnvBase, GymEnv, RewardSum, TransformedEnv
 
 from dmm_rl import atomic
 from dmm_rl.compare import format_table
-from dmm_rl.dqn import DQNConfig, Trainer
+from dmm_rl.dqn import DQN, DQNConfig, make_trainer
 from dmm_rl.sb3_peer import sb3_kwargs
 
 STEPS, UPDATES = 256, 128  # one training block
@@ -71,44 +71,44 @@ def torchrl_step(env: EnvBase) -> Callable[[], object]:
     return step
 
 
-def collector_frame(trainer: Trainer) -> Callable[[], object]:
+def collector_frame(agent: DQN) -> Callable[[], object]:
     """One frame of the trainer's collector (after its random frames), timed over whole batches."""
-    frames = iter(trainer.collector)
+    frames = iter(agent.collector)
     for _ in range(5):  # past the initial random frames
-        trainer.buffer.extend(next(frames).reshape(-1))
-    return lambda: trainer.buffer.extend(next(frames).reshape(-1))
+        agent.buffer.extend(next(frames).reshape(-1))
+    return lambda: agent.buffer.extend(next(frames).reshape(-1))
 
 
-def dqnloss_update(trainer: Trainer, fused: bool = False) -> Callable[[], object]:
-    """dmm_rl's gradient step as :class:`dmm_rl.dqn.Trainer` runs it: minibatches split from one sampled
+def dqnloss_update(agent: DQN, fused: bool = False) -> Callable[[], object]:
+    """dmm_rl's gradient step as :meth:`dmm_rl.dqn.DQN.learn` runs it: minibatches split from one sampled
     block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``.
     ``fused``: the same with torch's fused Adam kernel (faster, not bit-identical, so not the default)."""
-    c, loss, optim = trainer.config, trainer.loss, trainer.optim
+    c, loss, optim = agent.config, agent.loss, agent.optim
     if fused:
         optim = torch.optim.Adam(loss.parameters(), lr=c.lr, fused=True)
     batches: list = []
 
     def update() -> None:
         if not batches:
-            batches.extend(trainer.buffer.sample().split(c.batch_size))
+            batches.extend(agent.buffer.sample().split(c.batch_size))
         value = loss(batches.pop())["loss"]
         optim.zero_grad(set_to_none=True)
         value.backward()
         torch.nn.utils.clip_grad_norm_(loss.parameters(), c.grad_clip)
         optim.step()
-        trainer.target_updater.step()
+        agent.target_updater.step()
 
     return update
 
 
-def plain_torch_update(trainer: Trainer) -> Callable[[], object]:
+def plain_torch_update(agent: DQN) -> Callable[[], object]:
     """The same Huber DQN update in plain torch: the same MLP and stored frames as tensors, a minibatch of
     random indices per update (as SB3 samples), a frozen copy of the net as target."""
-    c = trainer.config
-    net = copy.deepcopy(trainer.actor.module[0].module)  # the QValueActor's MLP
+    c = agent.config
+    net = copy.deepcopy(agent.actor.module[0].module)  # the QValueActor's MLP
     target = copy.deepcopy(net).requires_grad_(False)
     optim = torch.optim.Adam(net.parameters(), lr=c.lr)
-    data = trainer.buffer[: len(trainer.buffer)]
+    data = agent.buffer[: len(agent.buffer)]
     obs, action = data["observation"], data["action"].argmax(-1, keepdim=True)
     next_obs, reward = data["next", "observation"], data["next", "reward"]
     alive = 1.0 - data["next", "terminated"].float()
@@ -156,7 +156,7 @@ def main() -> None:
     config = DQNConfig(
         learning_starts=STEPS, eval_every=10**9, target_return=None, log_dir=None, progress=False
     )
-    trainer = Trainer(config)
+    trainer = make_trainer(config)
     sb3_frames, sb3_update = sb3_parts(config)
     # (name, part of the block, calls per repeat, what a call is, the timed callable)
     parts = [
@@ -169,11 +169,11 @@ def main() -> None:
             1,
             torchrl_step(TransformedEnv(GymEnv("CartPole-v1"), RewardSum())),
         ),
-        ("dmm_rl Collector frame (env + policy)", "collection", 1, STEPS, collector_frame(trainer)),
+        ("dmm_rl Collector frame (env + policy)", "collection", 1, STEPS, collector_frame(trainer.agent)),
         ("SB3 collect_rollouts frame", "collection", 1, STEPS, sb3_frames),
-        ("dmm_rl DQNLoss update", "update", UPDATES, 1, dqnloss_update(trainer)),
-        ("DQNLoss update, fused Adam", "update", UPDATES, 1, dqnloss_update(trainer, fused=True)),
-        ("plain torch update, same net", "update", UPDATES, 1, plain_torch_update(trainer)),
+        ("dmm_rl DQNLoss update", "update", UPDATES, 1, dqnloss_update(trainer.agent)),
+        ("DQNLoss update, fused Adam", "update", UPDATES, 1, dqnloss_update(trainer.agent, fused=True)),
+        ("plain torch update, same net", "update", UPDATES, 1, plain_torch_update(trainer.agent)),
         ("SB3 DQN.train update", "update", UPDATES, 1, sb3_update),
     ]
     times: dict[str, list[float]] = {name: [] for name, *_ in parts}

@@ -22,8 +22,10 @@ from torchrl.envs import EnvBase, StepCounter, TransformedEnv
 
 from dmm_rl import FailureMemory, checkpoint
 from dmm_rl.checkpoint import CheckpointError
-from dmm_rl.compare import checkpoint_options, run_comparison
-from dmm_rl.dqn import DMMConfig, DQNConfig, Trainer, train
+from dmm_rl.dqn import DMMConfig, DQNConfig, make_trainer, train
+from dmm_rl.experiments.recipe import checkpoint_options
+from dmm_rl.runner import run_comparison
+from dmm_rl.training import Trainer
 
 DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0))
 SHORT = DQNConfig(
@@ -79,11 +81,11 @@ def same(a, b, path="state") -> None:
 
 def final_state(root: Path) -> dict:
     state = checkpoint.load_torch(checkpoint.latest(root) / "state.pt")
-    del state["loop"]  # the time spent and the next checkpoint's frames differ with the cadence
+    del state["trainer"]["loop"]  # the time spent and the next checkpoint's frames differ with the cadence
     for key in ("wall_time_s", "env_steps_per_s"):
-        del state["result"][key]
-    for env in ("env", "eval_env"):  # a pickle's bytes depend on object identities: compare one unpickled
-        state[env]["state"] = pickle.dumps(pickle.loads(state[env]["state"]))
+        del state["trainer"]["result"][key]
+    for env in (state["agent"]["env"], state["eval_env"]):  # a pickle's bytes depend on object identities
+        env["state"] = pickle.dumps(pickle.loads(env["state"]))
     return state
 
 
@@ -170,7 +172,7 @@ def test_sigkilled_saver_always_leaves_a_complete_checkpoint(tmp_path, capsys):
     config = dataclasses.replace(LOOP, checkpoint_dir=str(root))
     context = multiprocessing.get_context("fork")  # no re-import per child: 20 children in seconds
     rng = random.Random(6)
-    verifier = Trainer(config)
+    verifier = make_trainer(config)
     steps, phases = [], {"writing": 0, "deleting": 0}
     try:
         for _ in range(20):
@@ -191,10 +193,10 @@ def test_sigkilled_saver_always_leaves_a_complete_checkpoint(tmp_path, capsys):
             phases["deleting"] += any(root.glob(".tmp-del-*"))  # ... or while deleting an old one
             for folder in root.glob("ckpt-*"):  # whatever is visible under a checkpoint name is complete
                 checkpoint.open_checkpoint(folder)
-            folder = verifier.load_checkpoint(root)
+            folder = verifier.checkpointer.load(root)
             step = int(folder.name.split("-")[1])
             assert step == verifier.result.frames >= seen > before, (step, seen, before)
-            assert len(verifier.buffer) == min(step, config.buffer_size)
+            assert len(verifier.agent.buffer) == min(step, config.buffer_size)
             steps.append(step)
     finally:
         verifier.close()
@@ -218,7 +220,7 @@ def saved(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def loader():
-    trainer = Trainer(LOOP)
+    trainer = make_trainer(LOOP)
     yield trainer
     trainer.close()
 
@@ -260,7 +262,7 @@ def _corrupt(folder: Path, case: str) -> Path:
         ("truncated buffer", "truncated"),
         ("random bytes state", "corrupt"),
         ("random bytes manifest", "not a readable checkpoint manifest"),
-        ("wrong version", "format version 99, this dmm_rl reads version 1"),
+        ("wrong version", "format version 99, this dmm_rl reads version 2"),
         ("unreadable state, valid checksum", "not a readable checkpoint file"),
     ],
 )
@@ -268,7 +270,7 @@ def test_bad_checkpoint_files_name_the_file(saved, loader, tmp_path, case, messa
     folder = shutil.copytree(saved, tmp_path / saved.name)
     bad = _corrupt(folder, case)
     with pytest.raises(CheckpointError, match=message) as info:
-        loader.load_checkpoint(folder)
+        loader.checkpointer.load(folder)
     assert str(bad) in str(info.value)
     assert info.value.__cause__ is None  # the message is the whole story, not a pickle traceback
 
@@ -279,10 +281,10 @@ def test_checkpoint_of_other_dims_or_settings_is_refused(saved):
         (dataclasses.replace(LOOP, env_id="Acrobot-v1", dmm=None), "dims"),  # 6 observations, 3 actions
         (dataclasses.replace(LOOP, lr=1e-4), "other settings .*lr: saved 0.0023, now 0.0001"),
     ):
-        trainer = Trainer(config)
+        trainer = make_trainer(config)
         try:
             with pytest.raises(CheckpointError, match=message) as info:
-                trainer.load_checkpoint(saved)
+                trainer.checkpointer.load(saved)
             assert manifest in str(info.value)
         finally:
             trainer.close()
@@ -290,13 +292,13 @@ def test_checkpoint_of_other_dims_or_settings_is_refused(saved):
 
 def test_missing_or_garbled_pointer(tmp_path, loader):
     with pytest.raises(CheckpointError, match="no such checkpoint folder"):
-        loader.load_checkpoint(tmp_path / "nowhere")
+        loader.checkpointer.load(tmp_path / "nowhere")
     (tmp_path / "empty").mkdir()
     with pytest.raises(CheckpointError, match="holds no checkpoint"):
-        loader.load_checkpoint(tmp_path / "empty")
+        loader.checkpointer.load(tmp_path / "empty")
     (tmp_path / "empty" / checkpoint.POINTER).write_text("../../etc")
     with pytest.raises(CheckpointError, match=f"{tmp_path / 'empty' / 'latest'}: does not name a checkpoint"):
-        loader.load_checkpoint(tmp_path / "empty")
+        loader.checkpointer.load(tmp_path / "empty")
 
 
 def test_fresh_start_over_a_checkpoint_is_refused(saved):

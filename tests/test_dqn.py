@@ -6,8 +6,10 @@ import math
 import pytest
 import torch
 
-from dmm_rl.compare import load_results, run_comparison, summary_rows, write_outputs
 from dmm_rl.dqn import DMMConfig, DQNConfig, train
+from dmm_rl.evidence import Protocol
+from dmm_rl.report import load_results, summary_rows, write_outputs
+from dmm_rl.runner import run_comparison
 
 SHORT = DQNConfig(
     max_frames=2048,
@@ -66,13 +68,14 @@ def test_comparison_in_worker_processes_writes_outputs(tmp_path):
     base = dataclasses.replace(SHORT, max_frames=1024, eval_every=512)
     results = run_comparison(base, {"dqn": None, "dmm": DMM}, seeds=[0], workers=2)
     assert [(r.agent, r.seed) for r in results] == [("dqn", 0), ("dmm", 0)]
-    rows = summary_rows(results)
+    protocol = Protocol(threshold=475, budget=1024, task="cartpole")
+    rows = summary_rows(results, protocol)
     assert [r["agent"] for r in rows] == ["dqn", "dmm"] and rows[0]["solved"] == 0
-    paths = write_outputs(results, tmp_path, "test")
+    paths = write_outputs(results, tmp_path, "test", protocol)
     assert all(p.stat().st_size > 0 for p in paths.values())
     assert "| dqn |" in paths["summary"].read_text()
-    loaded, title = load_results(paths["json"])  # python -m dmm_rl.compare rebuilds the same tables
-    assert title == "test" and summary_rows(loaded) == rows
+    loaded, title, saved = load_results(paths["json"])  # python -m dmm_rl.compare rebuilds the same tables
+    assert title == "test" and saved == protocol and summary_rows(loaded, saved) == rows
 
 
 @pytest.mark.slow
@@ -103,16 +106,16 @@ def test_warm_started_memory(tmp_path):
 
 
 def test_target_network_is_copied_every_target_update_every_steps():
-    from dmm_rl.dqn import Trainer
+    from dmm_rl.dqn import make_trainer
 
-    trainer = Trainer(dataclasses.replace(SHORT, target_update_every=3))
+    trainer = make_trainer(dataclasses.replace(SHORT, target_update_every=3))
     try:
-        online = trainer.loss.value_network_params
-        target = trainer.loss.target_value_network_params
+        online = trainer.agent.loss.value_network_params
+        target = trainer.agent.loss.target_value_network_params
         copies = []
         for _ in range(7):
             online.apply(lambda p: p.data.add_(1.0))  # make the online net differ from the target
-            trainer.target_updater.step()
+            trainer.agent.target_updater.step()
             copies.append(
                 bool(
                     torch.equal(

@@ -46,7 +46,7 @@ def test_eval_env_starts_every_start_and_a_scripted_policy_solves_it(recipe: Mod
 def test_episode_row_counts_successes_and_blocked_pushes(recipe: ModuleType) -> None:
     # scores 1 - 0.01 * steps on success, -0.01 * 30 otherwise: 3 steps (2 blocked), 30 (30), 1 (0)
     episodes = [(3, 0.97), (33, -0.3), (34, 0.99)]
-    result = TrainResult("dqn", 0, frames=40, frames_to_solve=33, train_episodes=episodes)
+    result = TrainResult("dqn", 0, 40, None, eval_history=[(20, 0.5), (33, 1.0)], train_episodes=episodes)
     row = recipe.episode_row(result)
     assert row["blocked"] == row["blocked_first175"] == 32
     assert row["success_first175"] == round(2 / 3, 3) and row["score_first175"] == round(1.66 / 3, 3)
@@ -68,8 +68,10 @@ def test_recipe_runs_end_to_end(recipe: ModuleType, tmp_path: Path, monkeypatch:
     for run in runs:
         assert run["frames"] == 208 and len(run["test_returns"]) == 5
         assert set(run["test_returns"]) <= {0.0, 1.0}
-        assert run["failures"] == recipe.episode_row(TrainResult(**run))["blocked"] > 0
-    # DQN-DMM's memory holds every blocked push, also those of the unfinished last episode (< 30 steps)
+        # the run counts every blocked push, also those of the unfinished last episode (< 30 steps),
+        # which the episode table (read from finished episodes' scores) cannot see
+        assert 0 <= run["failures"] - recipe.episode_row(TrainResult(**run))["blocked"] < 30
+        assert run["failures"] > 0 and run["failure_history"][-1] == [208, run["failures"]]
+    # DQN-DMM's memory holds exactly the failures its run counted: one predicate
     log = tmp_path / "logs" / "dmm_seed0" / "scalars" / "dmm" / "failures_in_memory.csv"
-    in_memory = float(list(csv.reader(log.open()))[-1][1])
-    assert 0 <= in_memory - runs[1]["failures"] < 30
+    assert float(list(csv.reader(log.open()))[-1][1]) == runs[1]["failures"]

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from dmm_rl import compare
+from dmm_rl import compare, report, runner
 from dmm_rl.cli import main
-from dmm_rl.dqn import TrainResult
+from dmm_rl.dqn import DQNConfig, TrainResult
 from dmm_rl.evidence import Protocol, evidence_rows, run_measures
 
 FILES = ("runs.csv", "summary.md", "results.json", "curves.png", "evidence.md", "evidence.png")
@@ -86,16 +86,16 @@ def test_unknown_task_and_missing_ray_are_clear(capsys, monkeypatch):
 
     monkeypatch.setattr(builtins, "__import__", no_ray)
     with pytest.raises(ImportError, match=r"dmm_rl\[ray\]"):
-        compare._run_on_ray([], (), None, 1, False)
+        runner._run_on_ray([], None, 1, False)
 
 
 def test_a_run_that_raises_names_its_agent_and_seed():
     def broken_env():
         raise RuntimeError("the robot is unplugged")
 
-    config = compare.DQNConfig(name="dmm", seed=7, log_dir=None, progress=False)
-    with pytest.raises(compare.RunError, match=r"dmm_seed7 \(agent dmm, seed 7\).*unplugged"):
-        compare.run_one(config, broken_env)
+    config = DQNConfig(name="dmm", seed=7, log_dir=None, progress=False)
+    with pytest.raises(runner.RunError, match=r"dmm_seed7 \(agent dmm, seed 7\).*unplugged"):
+        runner.run_one(config, broken_env)
 
 
 def result(agent, seed, evals, failures, tests=(500.0,)):
@@ -108,6 +108,9 @@ def result(agent, seed, evals, failures, tests=(500.0,)):
         test_returns=list(tests),
         failures=failures,
     )
+
+
+PROTOCOL = Protocol(threshold=475, budget=10_000)
 
 
 def test_measures_of_a_run_by_hand():
@@ -139,12 +142,12 @@ def test_evidence_rows_by_hand():
 
 def test_merging_saved_comparisons(tmp_path):
     one, two = tmp_path / "a", tmp_path / "b"
-    compare.write_outputs([result("dqn", 0, [(2000, 500.0)], 5)], one, "one")
-    compare.write_outputs([result("dmm", 0, [(2000, 400.0)], 3)], two, "two")
-    runs, title = compare.merge_results([one / "results.json", two / "results.json"])
-    assert [r.agent for r in runs] == ["dqn", "dmm"] and title == "one"
+    report.write_outputs([result("dqn", 0, [(2000, 500.0)], 5)], one, "one", PROTOCOL)
+    report.write_outputs([result("dmm", 0, [(2000, 400.0)], 3)], two, "two", PROTOCOL)
+    runs, title, protocol = report.merge_results([one / "results.json", two / "results.json"])
+    assert [r.agent for r in runs] == ["dqn", "dmm"] and title == "one" and protocol == PROTOCOL
     with pytest.raises(ValueError, match="more than one"):
-        compare.merge_results([one / "results.json", one / "results.json"])
+        report.merge_results([one / "results.json", one / "results.json"])
 
 
 def flaky_env():
@@ -159,7 +162,7 @@ def flaky_env():
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_failing_run_is_reported_and_the_others_kept(workers):
-    base = compare.DQNConfig(
+    base = DQNConfig(
         max_frames=256,
         learning_starts=128,
         eval_every=256,
@@ -171,17 +174,17 @@ def test_a_failing_run_is_reported_and_the_others_kept(workers):
     with pytest.warns(
         RuntimeWarning, match=r"(?s)1 of 3 runs failed.*dqn_seed1 \(agent dqn, seed 1\).*unplugged"
     ):
-        results = compare.run_comparison(base, {"dqn": None}, [0, 1, 2], flaky_env, workers=workers)
+        results = runner.run_comparison(base, {"dqn": None}, [0, 1, 2], flaky_env, workers=workers)
     assert [r.seed for r in results] == [0, 2]
-    with pytest.raises(compare.RunError, match="every run failed"):
-        compare.run_comparison(base, {"dqn": None}, [1], flaky_env)
+    with pytest.raises(runner.RunError, match="every run failed"):
+        runner.run_comparison(base, {"dqn": None}, [1], flaky_env)
 
 
 def test_sweep_agents_grid():
     from dmm_rl.experiments.cartpole import AGENTS
 
-    grid = compare.sweep_agents({"dqn": None, "dmm": AGENTS["dmm"]}, sigmas=[0.1, 1.0], lams=[0.25])
+    grid = runner.sweep_agents({"dqn": None, "dmm": AGENTS["dmm"]}, sigmas=[0.1, 1.0], lams=[0.25])
     assert list(grid) == ["dqn", "dmm[sigma=0.1,lam=0.25]", "dmm[sigma=1,lam=0.25]"]
     assert grid["dmm[sigma=1,lam=0.25]"].sigma == 1.0 and grid["dmm[sigma=1,lam=0.25]"].lam == 0.25
     assert grid["dmm[sigma=0.1,lam=0.25]"].aggregate == AGENTS["dmm"].aggregate
-    assert compare.sweep_agents({"dmm": AGENTS["dmm"]}) == {"dmm": AGENTS["dmm"]}
+    assert runner.sweep_agents({"dmm": AGENTS["dmm"]}) == {"dmm": AGENTS["dmm"]}

@@ -79,13 +79,6 @@ def test_eval_env_scores_every_start_and_the_optimal_policy_hits_the_target(reci
     assert sum(returns) / len(returns) >= recipe.TARGET
 
 
-def test_stays_at_max_from(recipe: ModuleType) -> None:
-    top = 416 / 7
-    assert recipe.stays_at_max_from([(50, 0.0), (100, top), (150, 1.0), (200, top), (250, top)]) == 200
-    assert recipe.stays_at_max_from([(50, top), (100, 0.0)]) is None
-    assert recipe.stays_at_max_from([]) is None
-
-
 @pytest.mark.parametrize(
     "flags", [[], ["--no-stop", "--raw-obs", "--agent", "dmm"]], ids=["default", "no-stop-raw-obs"]
 )
@@ -101,6 +94,8 @@ def test_recipe_runs_end_to_end(
     assert [r["agent"] for r in runs] == (["dmm"] if flags else ["dqn", "dmm"])
     for run in runs:
         assert len(run["test_returns"]) == 7 and run["eval_history"]
-        assert run["failures"] == sum(60 - ret for _, ret in run["train_episodes"]) // 2 > 0
+        # every failed step (reward -1): those of the finished episodes, and of an unfinished last one
+        finished = sum(60 - ret for _, ret in run["train_episodes"]) // 2
+        assert 0 < finished <= run["failures"] <= finished + 60
         if "--no-stop" in flags:
             assert run["frames"] == 300

@@ -11,10 +11,10 @@ from tensordict import TensorDict
 from torchrl.data import OneHot
 
 import dmm_rl.dqn as dqn
-from dmm_rl.compare import run_comparison
 from dmm_rl.dqn import DQNConfig
 from dmm_rl.experiments import cartpole, peg_insertion, shower
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
+from dmm_rl.runner import run_comparison
 
 
 class TiedQNet(torch.nn.Module):

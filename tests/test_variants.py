@@ -12,7 +12,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from torchrl.modules import EGreedyModule
 
 from dmm_rl import DMMReward, FailureMemory
-from dmm_rl.dqn import DMMConfig, DQNConfig, Trainer
+from dmm_rl.dqn import DMMConfig, DQNConfig, make_trainer
 from dmm_rl.exploration import FailureAwareEGreedy
 
 EYE = torch.eye(2)
@@ -197,8 +197,17 @@ def test_bad_exploration_arguments():
 
 
 # -- wiring in train() -------------------------------------------------------------------------------------
-def trainer(dmm):
-    return Trainer(DQNConfig(dmm=dmm, max_frames=512, log_dir=None, progress=False))
+class trainer:
+    """The DQN agent of a built run, closed on exit."""
+
+    def __init__(self, dmm):
+        self.run = make_trainer(DQNConfig(dmm=dmm, max_frames=512, log_dir=None, progress=False))
+
+    def __getattr__(self, name):
+        return getattr(self.run.agent, name)
+
+    def close(self):
+        self.run.close()
 
 
 def test_trainer_wires_the_variants():

@@ -21,15 +21,19 @@ import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
-from dmm_rl.compare import recipe_parser, report, run_comparison, runner_options, sweep_agents
 from dmm_rl.dqn import DMMConfig, DQNConfig
-from dmm_rl.evidence import Protocol
+from dmm_rl.experiments import Task, register
+from dmm_rl.experiments.recipe import base_config, compare, task_parser
+from dmm_rl.runner import Agent, Peer
+from dmm_rl.sb3_peer import train_sb3
 
 # The state divided by CartPole's failure bounds (x: 2.4, theta: 0.21 rad) and typical velocities, so that
 # sigma is in units of "distance to failure" and no dimension dominates the distance.
 CARTPOLE_SCALE = (2.4, 3.0, 0.21, 3.0)
 TARGET = 475.0  # the greedy eval mean that counts as solved (CartPole-v1's reward threshold)
-MAX_RETURN = 500  # an episode that lasts 500 steps is truncated; any shorter one failed (the pole fell)
+# A failure is an episode that ends before 500 steps (the pole fell): DQNConfig's default predicate,
+# terminated and not truncated.
+BASE = DQNConfig(env_id="CartPole-v1")
 
 # The warm start's failure data: the final memory of one "dmm" run on seed 100 (no evaluation seed), made by
 #   python recipes/cartpole.py --agent dmm --seeds 100 --frames 50000 --no-stop --workers 1 \
@@ -40,9 +44,9 @@ DONOR = str(Path(__file__).parent / "data" / "cartpole_donor.pt")
 # bounded: P = the nearest failure's kernel, in [0, 1]; lam < 1 (the reward per step) keeps every shaped
 # reward > 0
 BOUNDED = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=CARTPOLE_SCALE)
-AGENTS: dict[str, DMMConfig | None] = {
+AGENTS: dict[str, Agent] = {
     "dqn": None,
-    "sb3": None,  # SB3's DQN with the same (rl-zoo) settings, measured the same way
+    "sb3": Peer(train_sb3),  # SB3's DQN with the same (rl-zoo) settings, measured the same way
     "dmm": BOUNDED,
     # the paper's eq. 1-2 as written: unnormalised sum over failures, raw state (falls into the trap)
     "dmm-paper": DMMConfig(sigma=0.5, lam=1.0, aggregate="sum", state_scale=None),
@@ -62,33 +66,15 @@ AGENTS: dict[str, DMMConfig | None] = {
 }
 
 
-def episode_failures(episode_return: float) -> int:
-    """1 when a training episode ended with the pole down (before 500 steps), else 0."""
-    return int(episode_return < MAX_RETURN)
-
-
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = recipe_parser(__doc__, AGENTS, frames=30_000, out="results/cartpole")
-    parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
+    parser = task_parser(__doc__, AGENTS, frames=30_000, out="results/cartpole")
     parser.add_argument("--save-memory", metavar="DIR", help="save each DMM run's final failure memory")
     args = parser.parse_args(argv)
-    base = DQNConfig(
-        env_id="CartPole-v1",
-        max_frames=args.frames,
-        target_return=None if args.no_stop else TARGET,
-        log_dir=f"{args.out}/logs",
-        checkpoint_every=args.checkpoint_every,
-    )
-    agents = sweep_agents({a: AGENTS[a] for a in args.agent}, args.sigma, args.lam)
-    options = runner_options(args)
-    results = run_comparison(base, agents, memory_dir=args.save_memory, **options)
-    if args.no_stop:  # the first greedy evaluation at the target, where a stopping run would have stopped
-        for r in results:
-            r.frames_to_solve = next((f for f, v in r.eval_history if v >= TARGET), None)
-    stop = "no stop" if args.no_stop else "stop when solved"
-    title = f"CartPole-v1, {args.frames} frames ({stop}), seeds {options['seeds']}"
-    report(results, args.out, title, Protocol(TARGET, base.frame_budget, episode_failures, task="cartpole"))
+    base = base_config(BASE, args, TARGET)
+    compare("cartpole", "CartPole-v1", base, AGENTS, args, TARGET, memory_dir=args.save_memory)
 
+
+register(Task("cartpole", TARGET, main))
 
 if __name__ == "__main__":
     main()

@@ -8,20 +8,20 @@ episode's score is 1 - 0.01 * steps on success, in [0.70, 0.99], and -0.3 otherw
 the square hole and rotate toward 0 degrees, averages 0.95: 5 steps; a physics divergence ends an episode
 early as a failure, scoring -0.01 a step). A training episode is a success when
 its score is > 0. Every push that does not insert is a blocked attempt (force > BLOCKED_FORCE; over a
-3000-step random run, every one was): an episode's score gives its steps, so blocked = steps - successes,
-for both agents (it replaces ``failures``, which here would count the insertions and physics divergences,
-this env's terminations). DQN-DMM's failures are the same blocked attempts (its predicate is blocked_attempt).
+3000-step random run, every one was): the run's failure predicate, ``blocked_attempt``, counts them (and
+physics divergences), and DQN-DMM records the same ones. The episode tables read them from the scores
+instead (an episode's score gives its steps: blocked = steps - successes).
 
 Solved = the greedy policy inserts the peg from every start of the training distribution: the 3 holes x the
 21 even start angles in [-20, 20] degrees, one episode each (:class:`FixedStartPeg`, whose return is 1 on
 insertion, 0 otherwise; the task is deterministic, so one rollout per start is exact). ``frames_to_solve``
 is the first greedy evaluation at a success rate of 1; by default the run stops there (``target_return``),
-as the paper's loop stops at its threshold; ``--no-stop`` trains every frame and reads the same from the
-evaluations. Besides the standard tables it prints, per run and per agent, the success rate and the mean
-score of the first 175 training episodes (the paper's Fig. 9) and of the last 175; writes runs.csv,
-summary.md (with the episode tables), results.json, curves.png (per env step), episodes.png (score and
-success rate per training episode, the paper's Figs. 9-10), evidence.md and evidence.png (IQM and 95% CIs
-over seeds: :mod:`dmm_rl.evidence`) under ``--out``.
+as the paper's loop stops at its threshold; ``--no-stop`` trains every frame. Besides the standard tables
+it prints, per run and per agent, the success rate and the mean score of the first 175 training episodes
+(the paper's Fig. 9) and of the last 175; writes runs.csv, summary.md (with the episode tables),
+results.json, curves.png (per env step), episodes.png (score and success rate per training episode, the
+paper's Figs. 9-10), evidence.md and evidence.png (IQM and 95% CIs over seeds: :mod:`dmm_rl.evidence`)
+under ``--out``.
 """
 
 from __future__ import annotations
@@ -38,10 +38,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
-from dmm_rl import atomic
-from dmm_rl.compare import format_table, recipe_parser, report, run_comparison, runner_options, sweep_agents
-from dmm_rl.dqn import DMMConfig, DQNConfig, TrainResult
-from dmm_rl.evidence import Protocol
+from dmm_rl import atomic, stats
+from dmm_rl.dqn import DMMConfig, DQNConfig
+from dmm_rl.experiments import Task, register
+from dmm_rl.experiments.recipe import base_config, compare, run_title, task_parser
+from dmm_rl.report import format_table, moving_average
+from dmm_rl.runner import Agent
+from dmm_rl.training import TrainResult
 from envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt
 
 TASK = {"max_steps": 30, "success_reward": 1.0, "step_cost": 0.01, "start_angle_range_deg": 20.0}
@@ -97,17 +100,18 @@ BASE = DQNConfig(
     eval_episodes=len(STARTS),
     test_episodes=len(STARTS),
     target_return=TARGET,
+    failure=blocked_attempt,  # a push that does not insert (force above BLOCKED_FORCE) or a divergence
 )
 
-AGENTS: dict[str, DMMConfig | None] = {
+AGENTS: dict[str, Agent] = {
     "dqn": None,
-    # failure = a blocked push or a physics divergence (the env's predicate), in the scaled state (state_scale
+    # the failures are the run's (blocked pushes and physics divergences), in the scaled state (state_scale
     # None: the observation is already divided by SCALE). With "max" a blocked transition's own (s, a) is in
     # the memory, so it gets the full penalty lam whatever sigma: a blocked push costs 0.51 instead of 0.01.
     # sigma only sets how much an insertion is penalised for lying near blocked pushes: the nearest with the
     # same action is one 2-degree step away (2/44 in the scaled angle); sigma = half a step (1/44) gives it
     # exp(-2) = 0.14. lam 0.5 < the success reward keeps the inserting step's shaped reward > 0.4.
-    "dmm": DMMConfig(sigma=1 / 44, lam=0.5, aggregate="max", predicate=blocked_attempt),
+    "dmm": DMMConfig(sigma=1 / 44, lam=0.5, aggregate="max"),
 }
 # the variants, on the same failures and kernel: action-contrastive and potential-based shaping (gamma is
 # the learner's), and failure-aware exploration without shaping
@@ -130,7 +134,8 @@ def episode_row(r: TrainResult) -> dict:
     success = scores > 0
     blocked = np.array([episode_failures(score) for score in scores], dtype=int)
     first, last = slice(0, PAPER_EPISODES), slice(-PAPER_EPISODES, None)
-    solved_at = sum(f <= r.frames_to_solve for f, _ in r.train_episodes) if r.frames_to_solve else None
+    solve, solved = stats.steps_to_solve(r.eval_history, TARGET, r.frames)
+    solved_at = sum(f <= solve for f, _ in r.train_episodes) if solved else None
     return {
         "agent": r.agent,
         "seed": r.seed,
@@ -172,11 +177,7 @@ def plot_episodes(results: list[TrainResult], path: str, title: str, window: int
         runs = [np.array([ret for _, ret in r.train_episodes]) for r in results if r.agent == agent]
         n = max(len(s) for s in runs)
         for ax, transform in ((axes[0], lambda s: s), (axes[1], lambda s: (s > 0).astype(float))):
-            smooth = [
-                np.convolve(transform(s), np.ones(window))[: len(s)]
-                / np.minimum(np.arange(1, len(s) + 1), window)
-                for s in runs
-            ]
+            smooth = [moving_average(transform(s), window) for s in runs]
             curves = np.stack([np.pad(c, (0, n - len(c)), constant_values=np.nan) for c in smooth])
             mean, sd = np.nanmean(curves, 0), np.nanstd(curves, 0)
             ax.plot(np.arange(1, n + 1), mean, color=color, label=f"{agent} ({len(runs)} seeds)")
@@ -188,44 +189,25 @@ def plot_episodes(results: list[TrainResult], path: str, title: str, window: int
     axes[0].legend()
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    atomic.save_figure(fig, path)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = recipe_parser(__doc__, AGENTS, frames=20_000, out="results/peg_insertion")
-    parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
+    parser = task_parser(__doc__, AGENTS, frames=20_000, out="results/peg_insertion")
     args = parser.parse_args(argv)
-
-    target = None if args.no_stop else TARGET
-    base = dataclasses.replace(
-        BASE,
-        max_frames=args.frames,
-        target_return=target,
-        log_dir=f"{args.out}/logs",
-        checkpoint_every=args.checkpoint_every,
-    )
-    agents = sweep_agents({a: AGENTS[a] for a in args.agent}, args.sigma, args.lam)
     train_env, eval_env = (functools.partial(make_env, c) for c in (PegInsertionEnv, FixedStartPeg))
-    options = runner_options(args)
-    results = run_comparison(base, agents, make_env=train_env, make_eval_env=eval_env, **options)
-    if args.no_stop:  # the first greedy evaluation with every start inserted, where target_return stops
-        for r in results:
-            r.frames_to_solve = next((f for f, v in r.eval_history if v >= TARGET), None)
+    base = base_config(BASE, args, TARGET)
+    results, paths = compare("peg", "Peg insertion", base, AGENTS, args, TARGET, train_env, eval_env)
     rows = [episode_row(r) for r in results]
-    for r, row in zip(results, rows):
-        r.failures = row["blocked"]  # blocked pushes, not insertions (see the module docstring)
-    stop = "no stop" if args.no_stop else "stop when solved"
-    title = f"Peg insertion, {args.frames} frames ({stop}), seeds {options['seeds']}"
-    protocol = Protocol(TARGET, base.frame_budget, episode_failures, task="peg")
-    paths = report(results, args.out, title, protocol)
     episode_tables = "\n\n".join(format_table(t) for t in (mean_rows(rows), rows))
     print("\n" + episode_tables)
     summary = paths["summary"].read_text() + "\n" + episode_tables + "\n"  # below the standard tables
     atomic.write_text(paths["summary"], summary)
-    plot_episodes(results, f"{args.out}/episodes.png", title)
+    plot_episodes(results, f"{args.out}/episodes.png", run_title("Peg insertion", args))
     print("wrote", f"{args.out}/episodes.png")
 
+
+register(Task("peg", TARGET, main))
 
 if __name__ == "__main__":
     main()

@@ -9,7 +9,8 @@ over the starts of each start's optimal return, computed by dynamic programming 
 (:func:`optimal_return`: 58, 60, 60, 60, 60, 60, 58, as from 35 or 41 the first step cannot reach the band).
 A run stops at its first greedy evaluation at that maximum (``target_return``), as the paper's loop stops at
 its threshold; the greedy policy is deterministic, so the stopped policy keeps that return. ``--no-stop``
-trains every frame and counts the frames from which every later greedy evaluation stays at the maximum.
+trains every frame; the evidence reads both the first solve and the frames from which every later greedy
+evaluation stays at the maximum.
 The Q-network sees (T - 38) / 3 (the starts span [-1, 1]); ``--raw-obs`` feeds T in degrees, the paper's
 state. Prints the tables; writes runs.csv, summary.md, results.json, curves.png, evidence.md and
 evidence.png (IQM and 95% CIs over seeds: :mod:`dmm_rl.evidence`) under ``--out``. A failure is a step
@@ -29,9 +30,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
-from dmm_rl.compare import recipe_parser, report, run_comparison, runner_options, sweep_agents
 from dmm_rl.dqn import DMMConfig, DQNConfig
-from dmm_rl.evidence import Protocol
+from dmm_rl.experiments import Task, register
+from dmm_rl.experiments.recipe import base_config, compare, task_parser
+from dmm_rl.runner import Agent
 from envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
 
 PARAMS = ShowerParams()  # the env's defaults: 60 actions, band 37..39, no noise, no termination
@@ -56,16 +58,6 @@ def optimal_return(params: ShowerParams, start: float) -> float:
 
 # the greedy eval mean at its maximum (returns are even integers: a shortfall is >= 2/7, far above 1e-6)
 TARGET = statistics.fmean(optimal_return(PARAMS, s) for s in STARTS) - 1e-6
-
-
-def stays_at_max_from(eval_history: list[tuple[int, float]]) -> int | None:
-    """The frames of the first greedy evaluation from which every later one is at the maximum, or None."""
-    frames = None
-    for f, value in reversed(eval_history):
-        if value < TARGET:
-            break
-        frames = f
-    return frames
 
 
 class EveryStartShower(ShowerEnv):
@@ -105,16 +97,17 @@ BASE = DQNConfig(
     eval_episodes=1,
     test_episodes=1,
     target_return=TARGET,
+    failure=shower_step_failed,  # a step that ends outside 37..39 C (reward -1)
 )
 
-AGENTS: dict[str, DMMConfig | None] = {
+AGENTS: dict[str, Agent] = {
     "dqn": None,
-    # failure = a step that ends outside 37..39 (reward -1), on the default 60-step env. sigma is in degrees
+    # the failures are the run's (a step outside 37..39), on the default 60-step env. sigma is in degrees
     # (main sets state_scale to map the observation back to degrees): 0.5 gives a neighbouring temperature
     # exp(-2) = 0.14 of a failure's penalty and another action at the same temperature exp(-4) = 0.02, so
     # the penalty stays on the failing pairs. "max" keeps P in [0, 1] however often a pair fails, and
     # lam 0.5 (half the reward's scale) makes a failed step cost at most 1.5 instead of 1.
-    "dmm": DMMConfig(sigma=0.5, lam=0.5, aggregate="max", predicate=shower_step_failed),
+    "dmm": DMMConfig(sigma=0.5, lam=0.5, aggregate="max"),
 }
 # the variants, on the same failures and kernel: the paper's unnormalised sum (lam 1), the action-contrastive
 # and potential-based shaping (gamma is the learner's), and failure-aware exploration without shaping
@@ -124,39 +117,22 @@ AGENTS["dmm-potential"] = dataclasses.replace(AGENTS["dmm"], shaping="potential"
 AGENTS["dmm-explore"] = dataclasses.replace(AGENTS["dmm"], lam=0.0, explore_beta=5.0)
 
 
-def episode_failures(episode_return: float) -> int:
-    """The failed steps of an episode: each step gives +1 in the band and -1 outside it."""
-    return int(PARAMS.episode_len - episode_return) // 2
-
-
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = recipe_parser(__doc__, AGENTS, frames=15_000, out="results/shower")
+    parser = task_parser(__doc__, AGENTS, frames=15_000, out="results/shower")
     parser.add_argument("--raw-obs", action="store_true", help="feed the temperature in degrees")
-    parser.add_argument("--no-stop", action="store_true", help="train every frame; solved = stays at max")
     args = parser.parse_args(argv)
-
     loc, scale = (0.0, 1.0) if args.raw_obs else (PARAMS.start_temperature, float(PARAMS.start_offset))
     # DMM's distances in degrees whatever the observation: its state_scale undoes the observation's scale
-    agents = {a: AGENTS[a] and dataclasses.replace(AGENTS[a], state_scale=(1 / scale,)) for a in args.agent}
-    agents = sweep_agents(agents, args.sigma, args.lam)
-    target = None if args.no_stop else TARGET
-    base = dataclasses.replace(
-        BASE,
-        max_frames=args.frames,
-        target_return=target,
-        log_dir=f"{args.out}/logs",
-        checkpoint_every=args.checkpoint_every,
-    )
+    agents = {
+        name: dataclasses.replace(a, state_scale=(1 / scale,)) if isinstance(a, DMMConfig) else a
+        for name, a in AGENTS.items()
+    }
     train_env, eval_env = (functools.partial(make_env, c, loc, scale) for c in (ShowerEnv, EveryStartShower))
-    options = runner_options(args)
-    results = run_comparison(base, agents, make_env=train_env, make_eval_env=eval_env, **options)
-    for r in results:  # the shower never terminates: count the failed (reward -1) steps of training instead
-        r.failures = sum(episode_failures(ret) for _, ret in r.train_episodes)
-        r.frames_to_solve = stays_at_max_from(r.eval_history) if args.no_stop else r.frames_to_solve
-    obs, stop = "T" if args.raw_obs else "(T-38)/3", "no stop" if args.no_stop else "stop at max"
-    title = f"Shower, obs {obs}, {args.frames} frames ({stop}), seeds {options['seeds']}"
-    report(results, args.out, title, Protocol(TARGET, base.frame_budget, episode_failures, task="shower"))
+    title = f"Shower, obs {'T' if args.raw_obs else '(T-38)/3'}"
+    compare("shower", title, base_config(BASE, args, TARGET), agents, args, TARGET, train_env, eval_env)
 
+
+register(Task("shower", TARGET, main))
 
 if __name__ == "__main__":
     main()

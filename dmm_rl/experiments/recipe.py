@@ -1,0 +1,107 @@
+"""What every task's command shares: its options, the base config they make, the comparison and report."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+from dmm_rl.dqn import DQNConfig, EnvFactory
+from dmm_rl.evidence import Protocol
+from dmm_rl.report import report
+from dmm_rl.runner import Agent, run_comparison, sweep_agents
+from dmm_rl.training import TrainResult
+
+
+def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argparse.ArgumentParser:
+    """The options every task takes: ``--agent``, ``--seeds``/``--num-seeds``, ``--frames``, ``--no-stop``,
+    ``--workers``, ``--out``, ``--backend``, the sweep (``--sigma``, ``--lam``) and the checkpoints."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--agent", "--agents", nargs="+", default=["dqn", "dmm"], choices=list(agents))
+    seeds = parser.add_mutually_exclusive_group()
+    seeds.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="the seeds (default 0 1 2)")
+    seeds.add_argument("--num-seeds", type=int, metavar="N", help="seeds 0 .. N-1 instead of --seeds")
+    parser.add_argument("--frames", type=int, default=frames, help="env steps per run at most")
+    parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
+    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument("--out", default=out)
+    parser.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray")
+    parser.add_argument("--ray-address", help="the Ray cluster to use (ray.init(address=...)); default local")
+    parser.add_argument(
+        "--sigma", type=float, nargs="+", help="sweep: each DMM agent at each of these sigmas"
+    )
+    parser.add_argument("--lam", type=float, nargs="+", help="sweep: each DMM agent at each of these lambdas")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        metavar="N",
+        help="save a checkpoint of each run every N frames, in <out>/checkpoints/<agent>_seed<seed>",
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the runs from their checkpoints in DIR (e.g. <out>/checkpoints); new ones go there",
+    )
+    return parser
+
+
+def seeds(args: argparse.Namespace) -> list[int]:
+    return list(range(args.num_seeds)) if args.num_seeds is not None else args.seeds
+
+
+def checkpoint_options(args: argparse.Namespace, out: str | Path) -> dict:
+    """:func:`~dmm_rl.runner.run_comparison`'s ``checkpoint_dir`` and ``resume`` from the options."""
+    if args.resume is None and args.checkpoint_every is None:
+        return {}
+    return {
+        "checkpoint_dir": args.resume or str(Path(out) / "checkpoints"),
+        "resume": args.resume is not None,
+    }
+
+
+def base_config(base: DQNConfig, args: argparse.Namespace, target: float) -> DQNConfig:
+    """``base`` with the options' budget, stop rule, log folder and checkpoint period."""
+    return dataclasses.replace(
+        base,
+        max_frames=args.frames,
+        target_return=None if args.no_stop else target,
+        log_dir=f"{args.out}/logs",
+        checkpoint_every=args.checkpoint_every,
+    )
+
+
+def compare(
+    task: str,
+    title: str,
+    base: DQNConfig,
+    agents: dict[str, Agent],
+    args: argparse.Namespace,
+    target: float,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+    memory_dir: str | None = None,
+) -> tuple[list[TrainResult], dict]:
+    """Runs the chosen agents (swept over ``--sigma``/``--lam``) on the chosen seeds and reports them,
+    judged by the task's protocol; returns the results and the written paths."""
+    chosen = sweep_agents({a: agents[a] for a in args.agent}, args.sigma, args.lam)
+    results = run_comparison(
+        base,
+        chosen,
+        seeds(args),
+        make_env=make_env,
+        make_eval_env=make_eval_env,
+        workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        memory_dir=memory_dir,
+        **checkpoint_options(args, args.out),
+    )
+    protocol = Protocol(target, base.frame_budget, task=task)
+    return results, report(results, args.out, run_title(title, args), protocol)
+
+
+def run_title(title: str, args: argparse.Namespace) -> str:
+    """The figures' title: the task's, its budget, stop rule and seeds."""
+    stop = "no stop" if args.no_stop else "stop when solved"
+    return f"{title}, {args.frames} frames ({stop}), seeds {seeds(args)}"

@@ -1,0 +1,174 @@
+"""Agents x seeds as independent runs: in this process, in a pool of worker processes, or as Ray tasks.
+
+An agent is its :class:`~dmm_rl.DMMConfig` (None for plain DQN), trained by :func:`dmm_rl.dqn.train`, or a
+:class:`Peer`: another library's trainer with the same settings and measurements (SB3's DQN). A run that
+raises comes back as a :class:`RunError` naming its agent and seed; the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import warnings
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from dmm_rl import checkpoint
+from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, train
+from dmm_rl.training import TrainResult
+
+
+@dataclass(frozen=True)
+class Peer:
+    """An agent trained by ``train(config, make_env, make_eval_env, resume=None) -> TrainResult`` instead
+    of :func:`dmm_rl.dqn.train` (a module-level function, so that it pickles to worker processes)."""
+
+    train: Callable[..., TrainResult]
+
+
+Agent = DMMConfig | Peer | None
+
+
+class RunError(RuntimeError):
+    """A run that raised: names the agent and the seed, so that the failing run can be rerun alone."""
+
+
+def run_one(
+    config: DQNConfig,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+    resume: bool = False,
+    memory_dir: str | os.PathLike | None = None,
+    trainer: Callable[..., TrainResult] = train,
+) -> TrainResult:
+    """One training run, with the modules dropped so that the result pickles small. With ``resume`` it
+    continues from the run's latest checkpoint, or starts afresh when it has none yet. With ``memory_dir``
+    a DQN-DMM run saves its final failure memory as ``<memory_dir>/<run_name>.pt`` (for a warm start).
+    An exception in the run comes back as a :class:`RunError` naming the run and its seed, with the
+    original as its cause."""
+    try:
+        found = checkpoint.latest(config.checkpoint_root) if resume else None
+        result = trainer(config, make_env, make_eval_env, resume=found)
+    except Exception as err:
+        raise RunError(
+            f"run {config.run_name} (agent {config.agent}, seed {config.seed}) failed: "
+            f"{type(err).__name__}: {err}"
+        ) from err
+    if memory_dir is not None and result.memory is not None:
+        result.memory.save(Path(memory_dir) / f"{config.run_name}.pt")
+    result.actor = result.memory = None
+    return result
+
+
+def run_comparison(
+    base: DQNConfig,
+    agents: dict[str, Agent],
+    seeds: Sequence[int],
+    make_env: EnvFactory | None = None,
+    workers: int = 1,
+    make_eval_env: EnvFactory | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    memory_dir: str | os.PathLike | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
+) -> list[TrainResult]:
+    """Trains every agent (name -> :data:`Agent`) on every seed; results ordered by agent, then seed.
+
+    The env factories (see :func:`dmm_rl.dqn.make_trainer`) must pickle (module-level functions or
+    ``functools.partial``) when ``workers > 1``. With ``checkpoint_dir``, each run keeps its checkpoints
+    (every ``base.checkpoint_every`` frames) in ``checkpoint_dir/<agent>_seed<seed>``; ``resume`` continues
+    each from there. With ``memory_dir`` each DQN-DMM run saves its final memory there. A run that raises
+    is left out with a warning naming it (all failing raises). ``backend="ray"`` runs every run as a Ray
+    task of one CPU: on the cluster at ``ray_address``, or on a local Ray of ``workers`` CPUs.
+    """
+    if resume and (checkpoint_dir is None or not Path(checkpoint_dir).is_dir()):
+        raise FileNotFoundError(
+            f"run_comparison: resume needs an existing checkpoint_dir, got {checkpoint_dir!r}."
+        )
+    runs = []
+    for name, agent in agents.items():
+        for seed in seeds:
+            dmm = None if isinstance(agent, Peer) else agent
+            config = dataclasses.replace(
+                base, name=name, dmm=dmm, seed=seed, progress=base.progress and workers == 1
+            )
+            if checkpoint_dir is not None:
+                config = dataclasses.replace(
+                    config, checkpoint_dir=str(Path(checkpoint_dir) / config.run_name)
+                )
+            trainer = agent.train if isinstance(agent, Peer) else train
+            runs.append((config, make_env, make_eval_env, resume, memory_dir, trainer))
+    show = base.progress
+    if backend == "ray":
+        outcomes = _run_on_ray(runs, ray_address, workers, show)
+    elif backend != "local":
+        raise ValueError(f"run_comparison: backend must be 'local' or 'ray', got {backend!r}.")
+    elif workers == 1:
+        outcomes = [_outcome(*run) for run in tqdm(runs, desc="runs", disable=not show)]
+    else:
+        outcomes = []
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_outcome, *run) for run in runs]
+            for future in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not show):
+                outcomes.append(future.result())
+    results = [r for r in outcomes if isinstance(r, TrainResult)]
+    failed = [str(r) for r in outcomes if not isinstance(r, TrainResult)]
+    if failed and not results:
+        raise RunError("every run failed:\n" + "\n".join(failed))
+    if failed:  # the others are kept: a sweep loses only the runs that raised, and says which
+        message = f"{len(failed)} of {len(runs)} runs failed and are left out:\n" + "\n".join(failed)
+        warnings.warn(message, RuntimeWarning, stacklevel=2)
+    order = {name: i for i, name in enumerate(agents)}
+    return sorted(results, key=lambda r: (order[r.agent], r.seed))
+
+
+def _outcome(*run_args) -> TrainResult | RunError:
+    """:func:`run_one`'s result, or the :class:`RunError` it raised (one failing run stops no other)."""
+    try:
+        return run_one(*run_args)
+    except RunError as err:
+        return err
+
+
+def _run_on_ray(runs: Sequence[tuple], address: str | None, workers: int, show: bool) -> list:
+    """Every run as a Ray task of one CPU; ray is an optional extra (``pip install "dmm_rl[ray]"``)."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ImportError('the ray backend needs ray: pip install "dmm_rl[ray]"') from err
+    if not ray.is_initialized():  # a cluster's address, or a Ray of `workers` CPUs started on this machine
+        cpus = {"num_cpus": workers} if address is None else {}
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, **cpus)
+    task = ray.remote(num_cpus=1)(_outcome)
+    pending = [task.remote(*run) for run in runs]
+    results = []
+    with tqdm(total=len(pending), desc="runs (ray)", disable=not show) as bar:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            results += ray.get(done)
+            bar.update(len(done))
+    return results
+
+
+def sweep_agents(
+    agents: dict[str, Agent], sigmas: Sequence[float] | None = None, lams: Sequence[float] | None = None
+) -> dict[str, Agent]:
+    """Each DMM agent at every (sigma, lam) of the grid, named ``"<agent>[sigma=..,lam=..]"`` (a value left
+    as None keeps the agent's own); agents without DMM stay as they are."""
+    if not sigmas and not lams:
+        return dict(agents)
+    out: dict[str, Agent] = {}
+    for name, agent in agents.items():
+        if not isinstance(agent, DMMConfig):
+            out[name] = agent
+            continue
+        for sigma in sigmas or [agent.sigma]:
+            for lam in lams or [agent.lam]:
+                out[f"{name}[sigma={sigma:g},lam={lam:g}]"] = dataclasses.replace(agent, sigma=sigma, lam=lam)
+    return out

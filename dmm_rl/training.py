@@ -1,0 +1,184 @@
+"""The run layer: what a training run does besides its algorithm.
+
+:class:`Trainer` drives an agent (anything with a ``collector``, an ``actor``, ``learn(data, frames)`` and a
+``state_dict``; :class:`dmm_rl.dqn.DQN` is one) over its collector: it counts frames and the task's
+failures, evaluates greedily on a schedule, logs to CSV, shows a progress bar, stops at the target or the
+budget, saves checkpoints (:class:`~dmm_rl.checkpointer.Checkpointer`), and returns a :class:`TrainResult`.
+The settings it reads are the run's config fields (``max_frames``, ``eval_every``, ``eval_episodes``,
+``target_return``, ``test_episodes``, ``failure``, ``num_threads``, ``log_dir``, ``run_name``,
+``progress``, ``checkpoint_every``, ``agent``, ``seed``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record.loggers.csv import CSVLogger
+from tqdm.auto import tqdm
+
+from dmm_rl.memory import FailureMemory
+from dmm_rl.transforms.predicates import failure_mask
+
+
+@dataclass
+class TrainResult:
+    """What a run measured. ``frames_to_solve`` is None when it never stopped at its target return."""
+
+    agent: str
+    seed: int
+    frames: int
+    frames_to_solve: int | None
+    eval_history: list[tuple[int, float]] = field(default_factory=list)  # (frames, greedy mean return)
+    train_episodes: list[tuple[int, float]] = field(default_factory=list)  # (frames at end, env return)
+    test_returns: list[float] = field(default_factory=list)
+    failures: int = 0  # training transitions that the task's failure predicate marks
+    failure_history: list[tuple[int, int]] = field(default_factory=list)  # (frames, failures so far)
+    losses: list[float] = field(default_factory=list)  # mean loss per training block
+    wall_time_s: float = 0.0  # training and periodic evaluation
+    env_steps_per_s: float = 0.0  # training throughput: frames per second of collection and updates
+    actor: torch.nn.Module | None = field(default=None, repr=False)
+    memory: FailureMemory | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (without the actor and memory modules)."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name not in ("actor", "memory")
+        }
+
+
+@torch.no_grad()
+def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int = 100_000) -> list[float]:
+    """Returns of greedy episodes: ``episodes`` rollouts, each giving one return per sub-env of a batched env
+    (a batched eval env runs until its first sub-env is done, so give its sub-envs one episode length)."""
+    returns = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            rollout = env.rollout(max_steps, actor, break_when_any_done=True)
+            returns += rollout["next", "reward"].sum(dim=rollout.ndim - 1).flatten().tolist()
+    return returns
+
+
+class Trainer:
+    """One run of an agent: the loop, its measurements and its schedule (see the module docstring).
+
+    Args:
+        config: the run's settings.
+        agent: the algorithm's pieces (``collector``, ``actor``, ``memory``, ``learn``, ``state_dict``).
+        eval_env: the greedy evaluation and test env.
+    """
+
+    def __init__(self, config: Any, agent: Any, eval_env: EnvBase) -> None:
+        self.config, self.agent, self.eval_env = config, agent, eval_env
+        self._threads = torch.get_num_threads()
+        torch.set_num_threads(config.num_threads)
+        self.logger = CSVLogger(config.run_name, log_dir=config.log_dir) if config.log_dir else None
+        self.result = TrainResult(agent=config.agent, seed=config.seed, frames=0, frames_to_solve=None)
+        self.next_eval, self.next_checkpoint = config.eval_every, config.checkpoint_every
+        self.eval_time = self.checkpoint_time = 0.0  # seconds, left out of the throughput
+        self.checkpointer = None  # set by a Checkpointer that saves this run
+
+    @property
+    def finished(self) -> bool:
+        """Training is over: the target was reached, or ``max_frames`` were collected."""
+        return self.result.frames_to_solve is not None or self.result.frames >= self.config.max_frames
+
+    def run(self) -> TrainResult:
+        """Trains until the greedy target or ``max_frames`` (from where a loaded checkpoint left off), then
+        runs the final greedy test."""
+        c, result = self.config, self.result
+        bar = tqdm(
+            total=c.max_frames,
+            initial=result.frames,
+            desc=c.run_name,
+            unit="frame",
+            leave=False,
+            disable=not c.progress,
+        )
+        start = time.perf_counter() - result.wall_time_s  # a resumed run goes on counting its time
+        try:
+            for data in () if self.finished else self.agent.collector:
+                data = data.reshape(-1)
+                result.frames += data.numel()
+                self._measure(data)
+                for name, value in self.agent.learn(data, result.frames).items():
+                    if name == "train/loss":
+                        result.losses.append(value)
+                    self._log(name, value)
+                bar.update(data.numel())
+                if result.frames >= self.next_eval:
+                    self._evaluate(bar)
+                result.wall_time_s = time.perf_counter() - start
+                if self.checkpointer is not None:
+                    self.checkpointer.maybe_save()
+                if self.finished:
+                    break
+            result.wall_time_s = time.perf_counter() - start
+            busy = result.wall_time_s - self.eval_time - self.checkpoint_time
+            result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
+            result.test_returns = evaluate(self.eval_env, self.agent.actor, c.test_episodes)
+        finally:
+            bar.close()
+        result.actor, result.memory = self.agent.actor, self.agent.memory
+        return result
+
+    def close(self) -> None:
+        """Stops the agent's collector, closes the eval env and gives back torch's thread count."""
+        self.agent.collector.shutdown()
+        self.eval_env.close()
+        torch.set_num_threads(self._threads)
+
+    def _measure(self, data) -> None:
+        """The batch's finished training episodes (env return) and its failures."""
+        result = self.result
+        done = data["next", "done"].squeeze(-1)
+        for ret in data["next", "episode_reward"][done].flatten().tolist():
+            result.train_episodes.append((result.frames, ret))
+            self._log("train/episode_return", ret)
+        result.failures += int(failure_mask(self.config.failure, data).sum())
+        result.failure_history.append((result.frames, result.failures))
+
+    def _evaluate(self, bar) -> None:
+        c, result = self.config, self.result
+        self.next_eval += c.eval_every
+        eval_start = time.perf_counter()
+        mean_return = statistics.fmean(evaluate(self.eval_env, self.agent.actor, c.eval_episodes))
+        self.eval_time += time.perf_counter() - eval_start
+        result.eval_history.append((result.frames, mean_return))
+        self._log("eval/return", mean_return)
+        bar.set_postfix(eval=f"{mean_return:.0f}", failures=result.failures)
+        if c.target_return is not None and mean_return >= c.target_return:
+            result.frames_to_solve = result.frames
+
+    def _log(self, name: str, value: float) -> None:
+        if self.logger is not None:
+            self.logger.log_scalar(name, value, step=self.result.frames)
+
+    # -- state ----------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The loop's own state: its schedule, its results so far (the agent, the envs and the logs are
+        the :class:`~dmm_rl.checkpointer.Checkpointer`'s)."""
+        return {
+            "loop": {
+                "next_eval": self.next_eval,
+                "next_checkpoint": self.next_checkpoint,
+                "eval_time": self.eval_time,
+                "checkpoint_time": self.checkpoint_time,
+            },
+            "result": self.result.to_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        loop = state["loop"]
+        self.next_eval, self.next_checkpoint = loop["next_eval"], loop["next_checkpoint"]
+        self.eval_time, self.checkpoint_time = loop["eval_time"], loop["checkpoint_time"]
+        for name, value in state["result"].items():
+            setattr(self.result, name, value)
