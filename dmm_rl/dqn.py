@@ -26,7 +26,7 @@ from torchrl.envs import Compose, EnvBase, GymEnv, RewardSum, TransformedEnv
 from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from dmm_rl import checkpoint
+from dmm_rl import checkpoint, validation
 from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.checkpointer import Checkpointer
 from dmm_rl.exploration import FailureAwareEGreedy
@@ -74,10 +74,9 @@ class DMMConfig:
             raise ValueError(f"DMMConfig: penalty_at must be 'sample' or 'collect', got {self.penalty_at!r}.")
         if self.shaping not in SHAPINGS:
             raise ValueError(f"DMMConfig: shaping must be one of {SHAPINGS}, got {self.shaping!r}.")
-        if self.lam < 0 or (self.explore_beta is not None and not math.isfinite(self.explore_beta)):
-            raise ValueError(
-                f"DMMConfig: need lam >= 0 and a finite explore_beta, got {self.lam}, {self.explore_beta}."
-            )
+        validation.number(self.lam, "lam", "DMMConfig", ge=0)
+        if self.explore_beta is not None:
+            validation.number(self.explore_beta, "explore_beta", "DMMConfig")
 
 
 @dataclass
@@ -151,12 +150,8 @@ class DQNConfig:
             "num_threads",
             "keep_checkpoints",
         )
-        for name in positive + ("checkpoint_every",):
-            value = getattr(self, name)
-            if value is None and name == "checkpoint_every":
-                continue
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"DQNConfig: {name} must be a positive int, got {value!r}.")
+        for name in positive + (() if self.checkpoint_every is None else ("checkpoint_every",)):
+            validation.integer(getattr(self, name), name, "DQNConfig")
         if not (0 <= self.eps_end <= self.eps_init <= 1):
             raise ValueError(
                 f"DQNConfig: need 0 <= eps_end <= eps_init <= 1, got {self.eps_end}, {self.eps_init}."

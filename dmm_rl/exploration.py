@@ -15,8 +15,6 @@ around past failures, as in Grollman & Billard's donut.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -24,6 +22,7 @@ from torchrl.data import OneHot
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import EGreedyModule
 
+from dmm_rl import validation
 from dmm_rl.memory import FailureMemory
 
 
@@ -75,15 +74,11 @@ class FailureAwareEGreedy(EGreedyModule):
                 f"FailureAwareEGreedy: needs a OneHot action spec of {memory.action_dim} actions (the "
                 f"memory's action_dim), got {spec}."
             )
-        if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not math.isfinite(beta):
-            raise ValueError(f"FailureAwareEGreedy: beta must be a finite number, got {beta!r}.")
-        if isinstance(random_frames, bool) or not isinstance(random_frames, int) or random_frames < 0:
-            raise ValueError(
-                f"FailureAwareEGreedy: random_frames must be an int >= 0, got {random_frames!r}."
-            )
+        beta = validation.number(beta, "beta", "FailureAwareEGreedy")
+        random_frames = validation.integer(random_frames, "random_frames", "FailureAwareEGreedy", minimum=0)
         super().__init__(spec, eps_init, eps_end, annealing_num_steps, action_key=action_key)
         self.memory = memory
-        self.beta = float(beta)
+        self.beta = beta
         self.observation_key = observation_key
         self.register_buffer("random_frames_left", torch.tensor(random_frames, dtype=torch.long))
 

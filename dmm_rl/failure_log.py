@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from dmm_rl import validation
 from dmm_rl.memory import FailureMemory
 
 FORMATS = {".csv": "csv", ".npz": "npz", ".pt": "pt", ".pth": "pt"}
@@ -85,10 +86,8 @@ def load_failures(
             f"{path}: unknown failure-log format {file_format or path.suffix!r}; use a .csv, .npz or .pt "
             f"file (or file_format='csv' | 'npz' | 'pt')."
         )
-    if discrete_actions is not None and (
-        isinstance(discrete_actions, bool) or not isinstance(discrete_actions, int) or discrete_actions < 1
-    ):
-        raise ValueError(f"load_failures: discrete_actions must be a positive int, got {discrete_actions!r}.")
+    if discrete_actions is not None:
+        validation.integer(discrete_actions, "discrete_actions", "load_failures")
     if kind == "pt":
         dims = {k: v for k, v in (("state_dim", state_dim), ("action_dim", action_dim)) if v is not None}
         try:
@@ -107,8 +106,10 @@ def load_failures(
                 f"{path}: holds {name} dim {array.shape[1]}, but {name}_dim={want} was asked for."
             )
     rows = len(states)
-    capacity = memory_kwargs.pop("capacity", max(_DEFAULT_CAPACITY, rows))
-    if isinstance(capacity, int) and not isinstance(capacity, bool) and rows > capacity:
+    capacity = validation.integer(
+        memory_kwargs.pop("capacity", max(_DEFAULT_CAPACITY, rows)), "capacity", "load_failures"
+    )
+    if rows > capacity:
         raise ValueError(f"{path}: holds {rows} failures, more than capacity={capacity}; nothing imported.")
     memory = FailureMemory(states.shape[1], actions.shape[1], capacity=capacity, **memory_kwargs)
     memory.add(torch.from_numpy(states), torch.from_numpy(actions))

@@ -4,22 +4,14 @@ replay buffer (partials stored at extend, brought up to date with the failures r
 import pytest
 import torch
 from tensordict import TensorDict
-from test_penalty_index import AGGREGATES, assert_within_tolerance, filled, reference
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 import dmm_rl.kernels.stamps as stamps_module
 from dmm_rl import DMMReward, FailureMemory
-from dmm_rl.kernels import dense
+from dmm_rl.kernels import AGGREGATES, dense
 from dmm_rl.transforms import CACHE_KEY
-
-
-def reference_all(memory: FailureMemory, states: torch.Tensor) -> torch.Tensor:
-    """The exact penalty of every one-hot action, ``[B, A]``."""
-    eye = torch.eye(memory.action_dim)
-    columns = [reference(memory, states, eye[a].expand(len(states), -1)) for a in range(memory.action_dim)]
-    return torch.stack(columns, 1)
 
 
 def new_points(memory: FailureMemory, n: int, g: torch.Generator, weights: bool = False) -> None:
@@ -30,7 +22,9 @@ def new_points(memory: FailureMemory, n: int, g: torch.Generator, weights: bool 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
 @pytest.mark.parametrize("weights", [False, True])
-def test_partial_brought_up_to_date_matches_exact(aggregate, weights):
+def test_partial_brought_up_to_date_matches_exact(
+    aggregate, weights, filled, reference, assert_within_tolerance, reference_all
+):
     memory, qs, qa, g = filled(2000, 3, aggregate, 0.4, capacity=4000, penalty_mode="indexed")
     one = qa[:, None, :]
     partial, stamp = memory.penalty_partial(qs, one)
@@ -50,7 +44,9 @@ def test_partial_brought_up_to_date_matches_exact(aggregate, weights):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_stale_partials_are_computed_afresh(aggregate, monkeypatch):
+def test_stale_partials_are_computed_afresh(
+    aggregate, monkeypatch, filled, reference, assert_within_tolerance
+):
     memory, qs, qa, g = filled(1500, 3, aggregate, 0.4, capacity=1600, penalty_mode="indexed")
     one = qa[:, None, :]
     partial, stamp = memory.penalty_partial(qs, one)
@@ -72,7 +68,7 @@ def sentinel(memory: FailureMemory, qs, qa) -> tuple:
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_a_stamp_holds_for_the_same_points_only(aggregate):
+def test_a_stamp_holds_for_the_same_points_only(aggregate, filled, reference, assert_within_tolerance):
     memory, qs, qa, g = filled(1500, 3, aggregate, 0.4, capacity=4000, penalty_mode="indexed")
     one = qa[:, None, :]
     partial, stamp = sentinel(memory, qs, qa)
@@ -96,7 +92,7 @@ def test_a_stamp_holds_for_the_same_points_only(aggregate):
     assert_within_tolerance(copy.penalty_from(qs, one, partial, stamp)[:, 0], reference(copy, qs, qa))
 
 
-def test_penalty_from_rejects_mismatched_shapes():
+def test_penalty_from_rejects_mismatched_shapes(filled):
     memory, qs, qa, _ = filled(100, 2, "max", 0.3, penalty_mode="indexed")
     partial, stamp = memory.penalty_partial(qs, qa[:, None, :])
     with pytest.raises(ValueError, match="do not fit"):
@@ -114,7 +110,7 @@ def transitions(n: int, g: torch.Generator) -> TensorDict:
 
 @pytest.mark.parametrize("shaping", ["penalty", "contrastive", "potential"])
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_buffer_rewards_with_cache_match_direct_shaping(shaping, aggregate):
+def test_buffer_rewards_with_cache_match_direct_shaping(shaping, aggregate, filled, reference_all):
     g = torch.Generator().manual_seed(1)
     memory, *_ = filled(1500, 3, aggregate, 0.5, capacity=5000, penalty_mode="indexed")
     shaping_t = DMMReward(memory, lam=0.5, shaping=shaping)
@@ -160,7 +156,7 @@ def test_in_an_env_no_cache_is_written():
     assert CACHE_KEY not in data.keys()
 
 
-def test_rows_stored_before_the_transform_was_appended_are_shaped_exactly():
+def test_rows_stored_before_the_transform_was_appended_are_shaped_exactly(filled, reference_all):
     """Rows extended before the DMMReward joined the buffer hold no partials (the storage fills the new key
     with zeros: a stamp of no points, which is true of them); they are shaped like the others."""
     g = torch.Generator().manual_seed(2)

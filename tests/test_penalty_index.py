@@ -11,63 +11,6 @@ from dmm_rl.kernels import tiled as kernels
 AGGREGATES = ["sum", "max", "noisy_or"]
 
 
-def reference(memory: FailureMemory, states, actions) -> torch.Tensor:
-    """The exact penalty: the dense path in float64 on the memory's own (stored) points."""
-    exact = FailureMemory(
-        memory.state_dim,
-        memory.action_dim,
-        sigma=float(memory.sigma),
-        capacity=memory.capacity,
-        state_scale=None if memory.state_scale.numel() == 0 else memory.state_scale.tolist(),
-        aggregate=memory.aggregate,
-        dtype=torch.float64,
-        penalty_mode="dense",
-    )
-    state = memory.state_dict()
-    exact.load_state_dict({k: v.double() if v.is_floating_point() else v for k, v in state.items()})
-    return exact.penalty(states.double(), actions.double())
-
-
-def assert_within_tolerance(got: torch.Tensor, exact: torch.Tensor) -> None:
-    err = (got.double() - exact).abs()
-    tol = 1e-6 + 1e-5 * exact.abs()
-    worst = int((err / tol).argmax())
-    assert (err <= tol).all(), f"query {worst}: got {float(got[worst])}, exact {float(exact[worst])}"
-
-
-def data(kind: str, n: int, state_dim: int, g: torch.Generator) -> torch.Tensor:
-    if kind == "spread":
-        return torch.randn(n, state_dim, generator=g)
-    if kind == "clustered":  # a few tight clusters far apart: tiles much narrower than the spread
-        centres = 4 * torch.randn(5, state_dim, generator=g)
-        return centres[torch.randint(5, (n,), generator=g)] + 0.05 * torch.randn(n, state_dim, generator=g)
-    # "lattice": values on a coarse grid, so that many points sit exactly on tile and box borders (and repeat)
-    return torch.randint(-6, 7, (n, state_dim), generator=g).float() * 0.25
-
-
-def queries(points: torch.Tensor, g: torch.Generator, n: int = 72) -> torch.Tensor:
-    """Near the data, between points, on the points themselves, and far from everything."""
-    near = points[torch.randint(len(points), (n // 3,), generator=g)] + 0.1 * torch.randn(
-        n // 3, points.shape[1], generator=g
-    )
-    on = points[torch.randint(len(points), (n // 6,), generator=g)]
-    spread = 2 * torch.randn(n - n // 3 - 2 * (n // 6), points.shape[1], generator=g)
-    far = 40 + torch.randn(n // 6, points.shape[1], generator=g)
-    return torch.cat([near, on, spread, far])
-
-
-def filled(n, state_dim, aggregate, sigma, kind="spread", n_actions=2, seed=0, **kw) -> tuple:
-    g = torch.Generator().manual_seed(seed)
-    memory = FailureMemory(
-        state_dim, n_actions, sigma=sigma, capacity=kw.pop("capacity", n), aggregate=aggregate, **kw
-    )
-    points = data(kind, n, state_dim, g)
-    memory.add(points, torch.eye(n_actions)[torch.randint(n_actions, (n,), generator=g)])
-    qs = queries(points, g)
-    qa = torch.eye(n_actions)[torch.randint(n_actions, (len(qs),), generator=g)]
-    return memory, qs, qa, g
-
-
 @pytest.mark.parametrize("aggregate", AGGREGATES)
 @pytest.mark.parametrize(
     "n, state_dim, sigma, kind",
@@ -79,7 +22,9 @@ def filled(n, state_dim, aggregate, sigma, kind="spread", n_actions=2, seed=0, *
         (1000, 1, 0.05, "lattice"),
     ],
 )
-def test_indexed_matches_float64_dense(aggregate, n, state_dim, sigma, kind):
+def test_indexed_matches_float64_dense(
+    aggregate, n, state_dim, sigma, kind, filled, reference, assert_within_tolerance
+):
     memory, qs, qa, _ = filled(n, state_dim, aggregate, sigma, kind, penalty_mode="indexed")
     assert memory.penalty_path == "indexed"
     assert_within_tolerance(memory.penalty(qs, qa), reference(memory, qs, qa))
@@ -87,7 +32,7 @@ def test_indexed_matches_float64_dense(aggregate, n, state_dim, sigma, kind):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_float64_memory_and_state_scale(aggregate):
+def test_float64_memory_and_state_scale(aggregate, filled, reference, assert_within_tolerance):
     memory, qs, qa, _ = filled(
         2000, 3, aggregate, 0.4, dtype=torch.float64, state_scale=[2.0, 0.5, 1.0], penalty_mode="indexed"
     )
@@ -97,7 +42,7 @@ def test_float64_memory_and_state_scale(aggregate):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_continuous_actions_index_the_joined_vectors(aggregate):
+def test_continuous_actions_index_the_joined_vectors(aggregate, reference, assert_within_tolerance):
     g = torch.Generator().manual_seed(3)
     memory = FailureMemory(3, 2, sigma=0.5, capacity=2000, aggregate=aggregate, penalty_mode="indexed")
     memory.add(torch.randn(2000, 3, generator=g), torch.rand(2000, 2, generator=g))
@@ -107,7 +52,9 @@ def test_continuous_actions_index_the_joined_vectors(aggregate):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_factorised_equals_direct_for_one_hot_actions(aggregate, monkeypatch):
+def test_factorised_equals_direct_for_one_hot_actions(
+    aggregate, monkeypatch, filled, reference, assert_within_tolerance
+):
     memory, qs, qa, _ = filled(1500, 3, aggregate, 0.6, n_actions=3, penalty_mode="indexed")
     factorised = memory.penalty(qs, qa)
     assert memory.backend.cache.groups is not None
@@ -122,7 +69,7 @@ def test_factorised_equals_direct_for_one_hot_actions(aggregate, monkeypatch):
 
 @pytest.mark.parametrize("mode", ["dense", "indexed"])
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_penalty_all_actions_is_each_action(mode, aggregate):
+def test_penalty_all_actions_is_each_action(mode, aggregate, filled, reference, assert_within_tolerance):
     memory, qs, _, _ = filled(1500, 3, aggregate, 0.5, n_actions=3, penalty_mode=mode)
     every = memory.penalty_all_actions(qs)
     assert every.shape == (len(qs), 3)
@@ -132,7 +79,7 @@ def test_penalty_all_actions_is_each_action(mode, aggregate):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_adding_after_querying_stays_exact(aggregate):
+def test_adding_after_querying_stays_exact(aggregate, filled, reference, assert_within_tolerance):
     memory, qs, qa, g = filled(2048, 3, aggregate, 0.3, capacity=2100, penalty_mode="indexed")
     memory.penalty(qs, qa)
     built = memory.backend.cache
@@ -152,7 +99,7 @@ def test_adding_after_querying_stays_exact(aggregate):
     assert memory.backend.cache is not built
 
 
-def test_clear_and_load_state_dict_drop_the_index():
+def test_clear_and_load_state_dict_drop_the_index(filled, reference, assert_within_tolerance):
     memory, qs, qa, g = filled(2000, 3, "sum", 0.4, penalty_mode="indexed")
     memory.penalty(qs, qa)
     memory.clear()
@@ -164,14 +111,14 @@ def test_clear_and_load_state_dict_drop_the_index():
     assert_within_tolerance(memory.penalty(qs, qa), reference(other, qs, qa))
 
 
-def test_index_is_not_persisted():
+def test_index_is_not_persisted(filled):
     memory, qs, qa, _ = filled(2000, 3, "max", 0.3, penalty_mode="indexed")
     memory.penalty(qs, qa)
     assert set(memory.state_dict()) == {"sigma", "state_scale", "states", "actions", "weights", "total_added"}
     assert "penalty_mode" not in memory.config()
 
 
-def test_auto_picks_dense_for_tiny_memories_and_high_dims():
+def test_auto_picks_dense_for_tiny_memories_and_high_dims(filled, reference, assert_within_tolerance):
     tiny, qs, qa, _ = filled(50, 4, "max", 0.3)
     assert tiny.penalty_mode == "auto" and tiny.penalty_path == "dense"
     size = backend_module.INDEX_MIN_SIZE["max"][4]
@@ -187,7 +134,7 @@ def test_auto_picks_dense_for_tiny_memories_and_high_dims():
 
 
 @pytest.mark.parametrize("mode", ["dense", "indexed"])
-def test_far_queries_give_exact_zero(mode):
+def test_far_queries_give_exact_zero(mode, filled):
     for aggregate in AGGREGATES:
         memory, _, qa, _ = filled(2000, 2, aggregate, 0.1, penalty_mode=mode)
         far = torch.full((len(qa), 2), 30.0)
@@ -211,7 +158,7 @@ def test_huge_coordinates_take_the_dense_path(dtype, coordinate):
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_same_points_give_the_same_bits_whatever_the_query_history(aggregate):
+def test_same_points_give_the_same_bits_whatever_the_query_history(aggregate, filled):
     """While the ring has not wrapped, what the index holds is a function of ``total_added``: a memory queried
     after every add and a fresh copy of its points answer bit for bit alike (a resumed run needs it)."""
     memory, qs, qa, g = filled(3000, 4, aggregate, 0.3, capacity=20_000)
