@@ -14,6 +14,8 @@ import time
 import warnings
 from pathlib import Path
 
+from torchrl.record.loggers.csv import CSVLogger
+
 from dmm_rl import checkpoint
 from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.training import Trainer
@@ -115,8 +117,9 @@ class Checkpointer:
         return Path(self.trainer.logger.experiment.log_dir) / "scalars"
 
     def _log_lengths(self) -> dict[str, int]:
-        """Bytes in each CSV scalar log of this run (every line is flushed as it is logged)."""
-        if self.trainer.logger is None:
+        """Bytes in each CSV scalar log of this run (every line is flushed as it is logged). TensorBoard and
+        W&B logs are append-only: a resumed run logs the steps after its checkpoint there again."""
+        if not isinstance(self.trainer.logger, CSVLogger):
             return {}
         folder = self._log_dir()
         return {p.relative_to(folder).as_posix(): p.stat().st_size for p in sorted(folder.rglob("*.csv"))}

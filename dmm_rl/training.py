@@ -4,9 +4,7 @@
 ``state_dict``; :class:`dmm_rl.dqn.DQN` is one) over its collector: it counts frames and the task's
 failures, evaluates greedily on a schedule, logs to CSV, shows a progress bar, stops at the target or the
 budget, saves checkpoints (:class:`~dmm_rl.checkpointer.Checkpointer`), and returns a :class:`TrainResult`.
-The settings it reads are the run's config fields (``max_frames``, ``eval_every``, ``eval_episodes``,
-``target_return``, ``test_episodes``, ``failure``, ``num_threads``, ``log_dir``, ``run_name``,
-``progress``, ``checkpoint_every``, ``agent``, ``seed``).
+Its settings are a :class:`~dmm_rl.config.RunConfig`'s.
 """
 
 from __future__ import annotations
@@ -20,9 +18,10 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.record.loggers.csv import CSVLogger
+from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
+from dmm_rl.config import RunConfig
 from dmm_rl.memory import FailureMemory
 from dmm_rl.transforms.predicates import failure_mask
 
@@ -67,6 +66,14 @@ def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int
     return returns
 
 
+def make_logger(config: RunConfig):
+    """TorchRL's logger of ``config.logger`` ("csv", "tensorboard" or "wandb") for this run: under
+    ``<log_dir>/<run_name>``, named by the run (wandb: project "dmm_rl"; ``WANDB_MODE=offline`` keeps it
+    local)."""
+    kwargs = {"wandb_kwargs": {"project": "dmm_rl"}} if config.logger == "wandb" else {}
+    return get_logger(config.logger, config.log_dir, config.run_name, **kwargs)
+
+
 class Trainer:
     """One run of an agent: the loop, its measurements and its schedule (see the module docstring).
 
@@ -76,11 +83,11 @@ class Trainer:
         eval_env: the greedy evaluation and test env.
     """
 
-    def __init__(self, config: Any, agent: Any, eval_env: EnvBase) -> None:
+    def __init__(self, config: RunConfig, agent: Any, eval_env: EnvBase) -> None:
         self.config, self.agent, self.eval_env = config, agent, eval_env
         self._threads = torch.get_num_threads()
         torch.set_num_threads(config.num_threads)
-        self.logger = CSVLogger(config.run_name, log_dir=config.log_dir) if config.log_dir else None
+        self.logger = make_logger(config) if config.log_dir else None
         self.result = TrainResult(agent=config.agent, seed=config.seed, frames=0, frames_to_solve=None)
         self.next_eval, self.next_checkpoint = config.eval_every, config.checkpoint_every
         self.eval_time = self.checkpoint_time = 0.0  # seconds, left out of the throughput

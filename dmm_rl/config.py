@@ -1,0 +1,133 @@
+"""What configures a run: the settings every algorithm's run shares (:class:`RunConfig`), the DMM's
+(:class:`DMMConfig`), and the fingerprint that says whether a checkpoint belongs to a run.
+
+Fields made with :func:`option` only say how a run is watched and kept (logs, progress bar, checkpoints,
+its budget, which may be extended): they are left out of the fingerprint. An algorithm's config (e.g.
+:class:`dmm_rl.dqn.DQNConfig`) is a ``RunConfig`` with its own hyper-parameters added.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dmm_rl import validation
+from dmm_rl.transforms.predicates import Predicate, terminated_not_truncated
+from dmm_rl.transforms.shaping import SHAPINGS
+
+LOGGERS = ("csv", "tensorboard", "wandb")
+
+
+def option(default, **kwargs):
+    """A run option: how a run is watched and kept, not what it computes (left out of its fingerprint)."""
+    return field(default=default, metadata={"option": True}, **kwargs)
+
+
+@dataclass
+class DMMConfig:
+    """The failure memory and penalty of DQN-DMM; the defaults are the bounded variant.
+
+    ``P = max_i k_i`` lies in [0, 1], so on a task with a reward of +1 a step (CartPole) every shaped reward
+    stays above ``1 - lam > 0`` for ``lam < 1``, and ending an episode early never pays; ``aggregate="sum"``
+    is the paper's. ``shaping`` picks the reward's form (:class:`~dmm_rl.DMMReward`; ``lam=0`` shapes
+    nothing), ``explore_beta`` the failure-aware exploration, ``steps_before``/``decay`` what the recorder
+    adds per failure, ``initial_memory`` a saved memory to start from.
+    """
+
+    sigma: float = 0.3  # in units of the scaled state
+    lam: float = 0.5  # penalty weight lambda; 0: no reward shaping (exploration only)
+    aggregate: str = "max"  # "sum" (paper, eq. 1), "max" or "noisy_or" (bounded)
+    kernel: str = "gaussian"  # or "donut" (Grollman & Billard's, see FailureMemory)
+    shaping: str = "penalty"  # "penalty" (eq. 2), "contrastive" or "potential" (see DMMReward)
+    explore_beta: float | None = None  # failure-aware exploration's beta; None: uniform (EGreedyModule)
+    state_scale: tuple[float, ...] | None = None  # None: raw distance (paper)
+    capacity: int = 100_000  # ring buffer size
+    penalty_at: str = "sample"  # "sample": in the replay buffer; "collect": in the env
+    predicate: Predicate | None = None  # what the recorder records; None: the run's failure predicate
+    steps_before: int = 1  # record the failing step and the steps_before - 1 before it
+    decay: float = 1.0  # the weight of the step j back: decay ** j
+    initial_memory: str | None = None  # a saved FailureMemory to start from (earlier runs, imported logs)
+
+    def __post_init__(self) -> None:
+        validation.one_of(self.penalty_at, "penalty_at", "DMMConfig", ("sample", "collect"))
+        validation.one_of(self.shaping, "shaping", "DMMConfig", SHAPINGS)
+        validation.number(self.lam, "lam", "DMMConfig", ge=0)
+        if self.explore_beta is not None:
+            validation.number(self.explore_beta, "explore_beta", "DMMConfig")
+
+
+@dataclass
+class RunConfig:
+    """The settings of a run that every algorithm shares: the task, the seed, the budget, the evaluation
+    schedule, what a failure is, the DMM (None: the plain algorithm) and the run options."""
+
+    env_id: str = "CartPole-v1"  # a gymnasium id, used when train() gets no env factory
+    seed: int = 0
+    max_frames: int = option(50_000)  # env steps of training at most (a run may be extended)
+    frames_per_batch: int = 256  # env steps per collection
+    eval_every: int = 2000  # env steps between greedy evaluations
+    eval_episodes: int = 5
+    target_return: float | None = 475.0  # stop when the greedy eval mean reaches it; None: never
+    test_episodes: int = 10  # the paper's final greedy test
+    failure: Predicate = terminated_not_truncated  # what a training failure is: the run counts them
+    dmm: DMMConfig | None = None  # None: the plain algorithm
+    name: str | None = None  # the agent's name in results; default "<algorithm>" or "dmm"
+    num_threads: int = 1  # torch threads: small nets run fastest on one, and seeds run in parallel
+    logger: str = option("csv")  # "csv", "tensorboard" or "wandb" (torchrl.record.loggers)
+    log_dir: str | None = option("results/logs")  # logs; None: no logging
+    exp_name: str | None = option(None)  # default: "<agent>_seed<seed>"
+    progress: bool = option(True)
+    checkpoint_every: int | None = option(None)  # env steps between checkpoints (and one at the end)
+    checkpoint_dir: str | None = option(None)  # default "results/checkpoints/<run_name>"
+    keep_checkpoints: int = option(1)  # complete checkpoints kept on disk, the newest ones
+
+    algorithm = "dqn"  # the plain agent's name (a class attribute, not a field)
+
+    @property
+    def agent(self) -> str:
+        return self.name or (self.algorithm if self.dmm is None else "dmm")
+
+    @property
+    def run_name(self) -> str:
+        """The run's name in logs and checkpoint folders: ``exp_name`` or ``"<agent>_seed<seed>"``."""
+        return self.exp_name or f"{self.agent}_seed{self.seed}"
+
+    @property
+    def frame_budget(self) -> int:
+        """The env steps a run trains at most: ``max_frames`` rounded up to whole collection batches."""
+        return math.ceil(self.max_frames / self.frames_per_batch) * self.frames_per_batch
+
+    @property
+    def checkpoint_root(self) -> Path:
+        """Where this run's checkpoints go."""
+        return Path(self.checkpoint_dir or f"results/checkpoints/{self.run_name}")
+
+    def __post_init__(self) -> None:
+        owner = type(self).__name__
+        for name in ("max_frames", "frames_per_batch", "eval_every", "eval_episodes", "num_threads"):
+            validation.integer(getattr(self, name), name, owner)
+        validation.integer(self.keep_checkpoints, "keep_checkpoints", owner)
+        if self.checkpoint_every is not None:
+            validation.integer(self.checkpoint_every, "checkpoint_every", owner)
+        validation.one_of(self.logger, "logger", owner, LOGGERS)
+        if not callable(self.failure):
+            raise ValueError(f"{owner}: failure must be a predicate (callable), got {self.failure!r}.")
+
+
+def fingerprint(config: RunConfig) -> dict:
+    """The settings that make a run what it is, JSON-ready (callables by name); a checkpoint can only be
+    continued with the same ones. :func:`option` fields are left out."""
+
+    def plain(value):
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        if callable(value):
+            return f"{getattr(value, '__module__', '?')}.{getattr(value, '__name__', type(value).__name__)}"
+        return value
+
+    fields = dataclasses.fields(config)
+    return {f.name: plain(getattr(config, f.name)) for f in fields if not f.metadata.get("option")}

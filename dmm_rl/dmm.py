@@ -1,0 +1,61 @@
+"""The DMM's parts for any algorithm's run: the memory, the recorder in the training env, the reward
+transform in the replay buffer (or in the env). An algorithm (:mod:`dmm_rl.dqn`, :mod:`dmm_rl.sac`)
+builds its own pieces and adds these; with ``config.dmm`` None it is the plain algorithm.
+"""
+
+from __future__ import annotations
+
+from torchrl.data import ReplayBuffer
+from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
+
+from dmm_rl.config import DMMConfig, RunConfig
+from dmm_rl.memory import FailureMemory
+from dmm_rl.transforms import DMMReward, FailureRecorder
+
+
+def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
+    """A failure memory sized for ``env``'s observation and action encodings, holding the points of
+    ``dmm.initial_memory`` if given (with this config's kernel settings, not the file's)."""
+    dims = {
+        "state_dim": env.observation_spec["observation"].shape[-1],
+        "action_dim": env.action_spec.shape[-1],
+    }
+    kernel = {
+        "sigma": dmm.sigma,
+        "capacity": dmm.capacity,
+        "state_scale": dmm.state_scale,
+        "aggregate": dmm.aggregate,
+        "kernel": dmm.kernel,
+    }
+    if dmm.initial_memory is not None:
+        return FailureMemory.load(dmm.initial_memory, **dims, **kernel)
+    return FailureMemory(**dims, **kernel)
+
+
+def make_reward_transform(dmm: DMMConfig, memory: FailureMemory, gamma: float) -> DMMReward:
+    """The DMMReward of ``dmm`` (its shaping; ``gamma`` is the learner's, for the potential-based form)."""
+    return DMMReward(memory, dmm.lam, shaping=dmm.shaping, gamma=gamma)
+
+
+def make_training_env(
+    base: EnvBase, config: RunConfig, memory: FailureMemory | None, gamma: float
+) -> TransformedEnv:
+    """``base`` with the env return tracked (RewardSum, before any penalty) and, for DQN-DMM, the recorder
+    (and the reward transform when the penalty is computed at collection time)."""
+    dmm = config.dmm
+    transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
+    if dmm is not None:
+        predicate = dmm.predicate or config.failure
+        transforms.append(FailureRecorder(memory, predicate, steps_before=dmm.steps_before, decay=dmm.decay))
+        if dmm.penalty_at == "collect" and dmm.lam > 0:
+            transforms.append(make_reward_transform(dmm, memory, gamma))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def add_buffer_transforms(
+    buffer: ReplayBuffer, config: RunConfig, memory: FailureMemory | None, gamma: float
+):
+    """Appends the DMMReward that shapes sampled rewards (the default ``penalty_at="sample"``)."""
+    dmm = config.dmm
+    if dmm is not None and dmm.penalty_at == "sample" and dmm.lam > 0:
+        buffer.append_transform(make_reward_transform(dmm, memory, gamma))

@@ -1,0 +1,83 @@
+"""A run of any algorithm, built and trained: seeding, both envs, the agent, its Trainer and Checkpointer.
+
+An algorithm module gives an agent class ``Agent(config, base_env)`` (:class:`dmm_rl.dqn.DQN`,
+:class:`dmm_rl.sac.SAC`); :func:`build` and :func:`train` do the rest the same way for all of them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+import torch
+from torchrl.envs import EnvBase, GymEnv
+
+from dmm_rl import checkpoint
+from dmm_rl.checkpoint import CheckpointError
+from dmm_rl.checkpointer import Checkpointer
+from dmm_rl.config import RunConfig, fingerprint
+from dmm_rl.training import Trainer, TrainResult
+
+EnvFactory = Callable[[], EnvBase]
+
+
+def build(
+    agent_class: type,
+    config: RunConfig,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+) -> Trainer:
+    """A run of ``config``, built and seeded: torch's seed, both envs (training ``seed``, evaluation
+    ``seed + 10_000``), the agent and its :class:`~dmm_rl.training.Trainer`, with a
+    :class:`~dmm_rl.checkpointer.Checkpointer` at ``config.checkpoint_root``. Call ``close()`` when done.
+
+    Args:
+        agent_class: builds the agent from ``(config, base_env)``.
+        config: the run's settings.
+        make_env: builds a fresh, untransformed env with an ``"observation"`` key; default
+            ``GymEnv(config.env_id)``.
+        make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
+    """
+    torch.manual_seed(config.seed)
+    make_env = make_env or (lambda: GymEnv(config.env_id))
+    base_env, eval_env = make_env(), (make_eval_env or make_env)()
+    base_env.set_seed(config.seed)
+    eval_env.set_seed(config.seed + 10_000)
+    trainer = Trainer(config, agent_class(config, base_env), eval_env)
+    try:
+        meta = {"dims": trainer.agent.dims, "config": fingerprint(config)}
+        Checkpointer(trainer, config.checkpoint_root, meta, keep=config.keep_checkpoints)
+    except CheckpointError:
+        trainer.close()
+        raise
+    return trainer
+
+
+def train(
+    agent_class: type,
+    config: RunConfig,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+    resume: str | os.PathLike | None = None,
+) -> TrainResult:
+    """Trains one agent on one seed; stops at ``config.target_return`` (greedy eval mean) or ``max_frames``.
+
+    ``resume``: a checkpoint folder, or a run's checkpoint root (its ``latest``), to continue from; the
+    result is the one the run would have given uninterrupted. None starts afresh, which a run with
+    ``checkpoint_every`` refuses over an existing checkpoint (and its CSV logs start empty).
+    """
+    trainer = build(agent_class, config, make_env, make_eval_env)
+    try:
+        if resume is not None:
+            trainer.checkpointer.load(resume)
+        elif config.checkpoint_every is not None:
+            found = checkpoint.latest(config.checkpoint_root)
+            if found is not None:
+                raise CheckpointError(
+                    f"{found}: a checkpoint of this run exists; continue it with resume="
+                    f"{str(config.checkpoint_root)!r} (a recipe: --resume DIR), or remove it to start afresh."
+                )
+            trainer.checkpointer.cut_logs({})
+        return trainer.run()
+    finally:
+        trainer.close()
