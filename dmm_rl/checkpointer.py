@@ -21,6 +21,28 @@ from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.training import Trainer
 
 
+def collection_state(collector, base_env) -> dict:
+    """A collector's counters and current observation, and its training env's internal state."""
+    state = collector.state_dict()
+    for key in ("policy_state_dict", "env_state_dict"):  # the agent saves its modules on its own
+        state.pop(key, None)
+    return {
+        "collector": dict(state),
+        # TorchRL keeps the collector's current observation (and episode sums) in the private `_carrier`,
+        # which its state_dict does not hold
+        "carrier": collector._carrier.to_dict(),
+        "env": {"state": checkpoint.env_state(base_env), "module": base_env.state_dict()},
+    }
+
+
+def load_collection_state(collector, base_env, state: dict) -> None:
+    """Restores :func:`collection_state`."""
+    collector.load_state_dict(state["collector"], strict=False)
+    collector._carrier.update(state["carrier"])
+    base_env.load_state_dict(state["env"]["module"])
+    checkpoint.load_env_state(base_env, state["env"]["state"])
+
+
 class Checkpointer:
     """Saves ``trainer``'s run every ``config.checkpoint_every`` frames (and at its end) under ``root``.
 

@@ -23,7 +23,8 @@ from torchrl.envs import EnvBase
 from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from dmm_rl import checkpoint, run, validation
+from dmm_rl import run, validation
+from dmm_rl.checkpointer import collection_state, load_collection_state
 from dmm_rl.config import DMMConfig, RunConfig, fingerprint, option
 from dmm_rl.dmm import add_buffer_transforms, make_memory, make_reward_transform, make_training_env
 from dmm_rl.exploration import FailureAwareEGreedy
@@ -180,20 +181,13 @@ class DQN:
         """Everything but the replay buffer's contents: Q-network and target network (the loss), optimizer,
         exploration, target-update counter, memory, the collector's counters and current observation, and
         the training env's internal state (:func:`dmm_rl.checkpoint.env_state`)."""
-        collector = self.collector.state_dict()
-        for key in ("policy_state_dict", "env_state_dict"):  # the actor and the memory are saved on their own
-            collector.pop(key, None)
         return {
             "loss": self.loss.state_dict(),
             "optim": self.optim.state_dict(),
             "explore": self.explore.state_dict(),
             "target_updater": {"counter": self.target_updater.counter},
             "memory": self.memory.state_dict() if self.memory is not None else None,
-            "collector": dict(collector),
-            # TorchRL keeps the collector's current observation (and episode sums) in the private
-            # `_carrier`, which its state_dict does not hold
-            "carrier": self.collector._carrier.to_dict(),
-            "env": {"state": checkpoint.env_state(self.base_env), "module": self.base_env.state_dict()},
+            **collection_state(self.collector, self.base_env),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -203,10 +197,7 @@ class DQN:
         self.target_updater.counter = state["target_updater"]["counter"]
         if self.memory is not None:
             self.memory.load_state_dict(state["memory"])
-        self.collector.load_state_dict(state["collector"], strict=False)
-        self.collector._carrier.update(state["carrier"])
-        self.base_env.load_state_dict(state["env"]["module"])
-        checkpoint.load_env_state(self.base_env, state["env"]["state"])
+        load_collection_state(self.collector, self.base_env, state)
 
 
 # -- a run --------------------------------------------------------------------------------------------------

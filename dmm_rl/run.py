@@ -10,7 +10,7 @@ import os
 from collections.abc import Callable
 
 import torch
-from torchrl.envs import EnvBase, GymEnv
+from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from dmm_rl import checkpoint
 from dmm_rl.checkpoint import CheckpointError
@@ -19,6 +19,14 @@ from dmm_rl.config import RunConfig, fingerprint
 from dmm_rl.training import Trainer, TrainResult
 
 EnvFactory = Callable[[], EnvBase]
+
+
+def gym_env(env_id: str) -> EnvBase:
+    """TorchRL's ``GymEnv(env_id)``, its float64 observations (MuJoCo's) as float32 for the networks."""
+    env = GymEnv(env_id)
+    if any(spec.dtype == torch.float64 for spec in env.observation_spec.values(True, True)):
+        return TransformedEnv(env, DoubleToFloat())
+    return env
 
 
 def build(
@@ -35,11 +43,11 @@ def build(
         agent_class: builds the agent from ``(config, base_env)``.
         config: the run's settings.
         make_env: builds a fresh, untransformed env with an ``"observation"`` key; default
-            ``GymEnv(config.env_id)``.
+            :func:`gym_env` of ``config.env_id``.
         make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
     """
     torch.manual_seed(config.seed)
-    make_env = make_env or (lambda: GymEnv(config.env_id))
+    make_env = make_env or (lambda: gym_env(config.env_id))
     base_env, eval_env = make_env(), (make_eval_env or make_env)()
     base_env.set_seed(config.seed)
     eval_env.set_seed(config.seed + 10_000)

@@ -18,8 +18,9 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from dmm_rl import checkpoint
-from dmm_rl.dqn import DMMConfig, DQNConfig, EnvFactory, train
+from dmm_rl import checkpoint, dqn
+from dmm_rl.config import DMMConfig, RunConfig
+from dmm_rl.run import EnvFactory
 from dmm_rl.training import TrainResult
 
 
@@ -39,12 +40,12 @@ class RunError(RuntimeError):
 
 
 def run_one(
-    config: DQNConfig,
+    config: RunConfig,
     make_env: EnvFactory | None = None,
     make_eval_env: EnvFactory | None = None,
     resume: bool = False,
     memory_dir: str | os.PathLike | None = None,
-    trainer: Callable[..., TrainResult] = train,
+    trainer: Callable[..., TrainResult] = dqn.train,
 ) -> TrainResult:
     """One training run, with the modules dropped so that the result pickles small. With ``resume`` it
     continues from the run's latest checkpoint, or starts afresh when it has none yet. With ``memory_dir``
@@ -66,7 +67,7 @@ def run_one(
 
 
 def run_comparison(
-    base: DQNConfig,
+    base: RunConfig,
     agents: dict[str, Agent],
     seeds: Sequence[int],
     make_env: EnvFactory | None = None,
@@ -77,6 +78,7 @@ def run_comparison(
     memory_dir: str | os.PathLike | None = None,
     backend: str = "local",
     ray_address: str | None = None,
+    train: Callable[..., TrainResult] = dqn.train,
 ) -> list[TrainResult]:
     """Trains every agent (name -> :data:`Agent`) on every seed; results ordered by agent, then seed.
 
@@ -85,7 +87,9 @@ def run_comparison(
     (every ``base.checkpoint_every`` frames) in ``checkpoint_dir/<agent>_seed<seed>``; ``resume`` continues
     each from there. With ``memory_dir`` each DQN-DMM run saves its final memory there. A run that raises
     is left out with a warning naming it (all failing raises). ``backend="ray"`` runs every run as a Ray
-    task of one CPU: on the cluster at ``ray_address``, or on a local Ray of ``workers`` CPUs.
+    task of one CPU: on the cluster at ``ray_address``, or on a local Ray of ``workers`` CPUs. ``train``
+    trains the agents that are no :class:`Peer` (:func:`dmm_rl.dqn.train`; :func:`dmm_rl.sac.train` for a
+    ``SACConfig``).
     """
     if resume and (checkpoint_dir is None or not Path(checkpoint_dir).is_dir()):
         raise FileNotFoundError(

@@ -16,6 +16,8 @@ BUILTIN = {
     "cartpole": "dmm_rl.experiments.cartpole",
     "shower": "dmm_rl.experiments.shower",
     "peg": "dmm_rl.experiments.peg_insertion",
+    "pendulum": "dmm_rl.experiments.pendulum",
+    "double-pendulum": "dmm_rl.experiments.pendulum",
 }
 
 

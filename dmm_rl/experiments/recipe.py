@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from dmm_rl.dqn import DQNConfig, EnvFactory
+from dmm_rl import dqn
+from dmm_rl.config import RunConfig
 from dmm_rl.evidence import Protocol
 from dmm_rl.report import report
+from dmm_rl.run import EnvFactory
 from dmm_rl.runner import Agent, run_comparison, sweep_agents
 from dmm_rl.training import TrainResult
 
@@ -60,7 +62,7 @@ def checkpoint_options(args: argparse.Namespace, out: str | Path) -> dict:
     }
 
 
-def base_config(base: DQNConfig, args: argparse.Namespace, target: float) -> DQNConfig:
+def base_config(base: RunConfig, args: argparse.Namespace, target: float) -> RunConfig:
     """``base`` with the options' budget, stop rule, log folder and checkpoint period."""
     return dataclasses.replace(
         base,
@@ -74,13 +76,14 @@ def base_config(base: DQNConfig, args: argparse.Namespace, target: float) -> DQN
 def compare(
     task: str,
     title: str,
-    base: DQNConfig,
+    base: RunConfig,
     agents: dict[str, Agent],
     args: argparse.Namespace,
     target: float,
     make_env: EnvFactory | None = None,
     make_eval_env: EnvFactory | None = None,
     memory_dir: str | None = None,
+    train: Callable[..., TrainResult] = dqn.train,
 ) -> tuple[list[TrainResult], dict]:
     """Runs the chosen agents (swept over ``--sigma``/``--lam``) on the chosen seeds and reports them,
     judged by the task's protocol; returns the results and the written paths."""
@@ -95,9 +98,10 @@ def compare(
         backend=args.backend,
         ray_address=args.ray_address,
         memory_dir=memory_dir,
+        train=train,
         **checkpoint_options(args, args.out),
     )
-    protocol = Protocol(target, base.frame_budget, task=task)
+    protocol = Protocol(target, base.frame_budget, baseline=base.algorithm, task=task)
     return results, report(results, args.out, run_title(title, args), protocol)
 
 
