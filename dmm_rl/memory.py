@@ -5,15 +5,25 @@ travels inside the ``state_dict`` of any TorchRL transform, env or replay buffer
 shared by reference between a :class:`~dmm_rl.FailureRecorder` (which writes it) and a
 :class:`~dmm_rl.DMMReward` (which reads it). The penalty itself is computed by its
 :class:`~dmm_rl.kernels.PenaltyBackend` (the exact dense kernel, or a tiled index where it pays).
+
+Across processes: after :meth:`FailureMemory.share_memory` the ring and its counters live in shared memory
+with a cross-process lock, and every pickled copy (what a ``ParallelEnv`` or collector worker gets of its
+env factory, whichever way TorchRL pickles it) writes and reads the same points.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Sequence
+import pickle
+import tempfile
+import weakref
+from collections.abc import Iterator, Sequence
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import torch
+import torch.multiprocessing  # noqa: F401  (registers torch's shared-memory reductions with ForkingPickler)
 from torch import nn
 
 from dmm_rl import atomic, validation
@@ -89,7 +99,12 @@ class FailureMemory(nn.Module):
         self.register_buffer("weights", torch.ones(capacity, dtype=dtype))
         # Points ever added; the ring's next slot is total_added % capacity.
         self.register_buffer("total_added", torch.zeros((), dtype=torch.long))
-        self.weighted = False  # some point has a weight < 1 (derived from the buffers)
+        # Derived, not saved, but shared with the points: whether some weight is < 1, and a version that
+        # changes whenever the points are replaced (not only added to), so every process's backend knows.
+        self.register_buffer("_weighted", torch.zeros((), dtype=torch.bool), persistent=False)
+        self.register_buffer("_points_version", torch.zeros((), dtype=torch.long), persistent=False)
+        self.home_pid = os.getpid()  # the process that made the memory (a pickled copy keeps it)
+        self._lock_path: str | None = None  # the cross-process lock of a shared memory
         self.backend = PenaltyBackend(self, penalty_mode)
 
     @property
@@ -107,6 +122,78 @@ class FailureMemory(nn.Module):
 
     def __len__(self) -> int:
         return min(int(self.total_added), self.capacity)
+
+    @property
+    def weighted(self) -> bool:
+        """Whether some point has a weight < 1 (its distances then get the weight coordinate)."""
+        return bool(self._weighted)
+
+    @property
+    def version(self) -> int:
+        """Changes whenever the points are replaced (clear, load_state_dict, a first weight < 1)."""
+        return int(self._points_version)
+
+    @property
+    def is_shared(self) -> bool:
+        """Whether the ring lives in shared memory (:meth:`share_memory`)."""
+        return self.states.is_shared()
+
+    def share_memory(self) -> FailureMemory:
+        """Moves the ring and its counters to shared memory and gives them a cross-process lock, so that
+        the copies of this memory in worker processes (``ParallelEnv`` workers, the envs and policies of
+        ``MultiSyncCollector`` / ``MultiAsyncCollector`` workers) write and read the same points: every
+        failure a worker records is in the learner's memory as soon as it is recorded, none lost or twice.
+        Call it before the workers start; CPU only (a CUDA memory is shared by CUDA IPC, without the lock).
+        """
+        super().share_memory()
+        self._ensure_lock()
+        return self
+
+    def _ensure_lock(self) -> None:
+        if self._lock_path is None and self.states.device.type == "cpu":
+            fd, path = tempfile.mkstemp(prefix="dmm_rl-memory-", suffix=".lock")
+            os.close(fd)
+            self._lock_path = path
+            weakref.finalize(self, _remove_file, path, os.getpid())
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """The cross-process lock around a write of a shared memory (nothing for a private one)."""
+        if self._lock_path is None:
+            yield
+            return
+        import fcntl
+
+        with open(self._lock_path, "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+
+    def __getstate__(self) -> dict:
+        """A pickled copy of a shared memory refers to the same shared buffers (by a handle that any
+        pickler carries, cloudpickle included); the backend's derived index is never pickled."""
+        state = self.__dict__.copy()
+        state["backend"] = self.backend.mode
+        if self.is_shared:
+            self._ensure_lock()
+            state["_lock_path"] = self._lock_path
+            state["_buffers"] = {
+                k: _SharedHandle(bytes(ForkingPickler.dumps(v))) if v is not None and v.is_shared() else v
+                for k, v in self._buffers.items()
+            }
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        mode = state.pop("backend")
+        state["_buffers"] = {
+            k: pickle.loads(v.blob) if isinstance(v, _SharedHandle) else v
+            for k, v in state["_buffers"].items()
+        }
+        super().__setstate__(state)
+        self.backend = PenaltyBackend(self, mode)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -131,26 +218,30 @@ class FailureMemory(nn.Module):
             return
         skipped = max(0, n - self.capacity)  # only the newest `capacity` points would survive the ring
         states, actions, weights = states[skipped:], actions[skipped:], weights[skipped:]
-        start = (int(self.total_added) + skipped) % self.capacity  # where they would have landed
-        slots = (torch.arange(states.shape[0], device=self.states.device) + start) % self.capacity
-        self.states[slots] = states
-        self.actions[slots] = actions
-        self.weights[slots] = weights
-        if not self.weighted and bool((weights < 1).any()):
-            self.weighted = True
-            self.backend.invalidate()
-        self.total_added += n
+        with self._writing():  # one writer at a time; readers see the points before the new total
+            start = (int(self.total_added) + skipped) % self.capacity  # where they would have landed
+            slots = (torch.arange(states.shape[0], device=self.states.device) + start) % self.capacity
+            self.states[slots] = states
+            self.actions[slots] = actions
+            self.weights[slots] = weights
+            if not self.weighted and bool((weights < 1).any()):
+                self._weighted.fill_(True)
+                self.invalidate_index()
+            self.total_added += n
 
     def clear(self) -> None:
         """Forgets every failure point."""
-        self.total_added.zero_()
-        self.weights.fill_(1)
-        self.weighted = False
-        self.backend.invalidate()
+        with self._writing():
+            self.total_added.zero_()
+            self.weights.fill_(1)
+            self._weighted.fill_(False)
+            self.invalidate_index()
 
     def invalidate_index(self) -> None:
-        """Drops the backend's derived index and cached stamps: call it after writing the buffers by hand
-        (``add``, ``clear`` and ``load_state_dict`` need none)."""
+        """Drops every backend's derived index and cached stamps, in this process and in those sharing the
+        memory: call it after writing the buffers by hand (``add``, ``clear`` and ``load_state_dict`` need
+        none)."""
+        self._points_version += 1
         self.backend.invalidate()
 
     # -- reading ----------------------------------------------------------------------------------------
@@ -291,11 +382,16 @@ class FailureMemory(nn.Module):
                 )
         if prefix + "weights" not in state_dict:  # a state_dict from before weights existed: all 1
             state_dict = {**state_dict, prefix + "weights": torch.ones_like(self.weights)}
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )
-        self.weighted = bool((self.weights[: len(self)] < 1).any())
-        self.backend.invalidate()
+        mine = {prefix + k: v for k, v in self._buffers.items() if v is not None}
+        same = [_same_storage(mine[k], v) for k, v in state_dict.items() if k in mine]
+        if same and all(same):
+            return  # its own shared buffers (an EnvCreator's worker loading the learner's): nothing to copy
+        with self._writing():
+            super()._load_from_state_dict(
+                state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+            )
+            self._weighted.fill_(bool((self.weights[: len(self)] < 1).any()))
+            self.invalidate_index()
 
     # -- checks -----------------------------------------------------------------------------------------
     def _check_pairs(
@@ -350,6 +446,24 @@ class FailureMemory(nn.Module):
         if self.kernel == "donut" and bool((weights < 1).any()):
             raise ValueError("FailureMemory.add: the donut kernel takes no weights (all must be 1).")
         return weights
+
+
+class _SharedHandle:
+    """A shared buffer pickled by torch's shared-memory reduction (its bytes: any pickler carries them)."""
+
+    def __init__(self, blob: bytes) -> None:
+        self.blob = blob
+
+
+def _same_storage(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return isinstance(b, torch.Tensor) and a.device == b.device and a.data_ptr() == b.data_ptr()
+
+
+def _remove_file(path: str, owner: int) -> None:
+    """Removes the lock file of a shared memory, in the process that made it only."""
+    if os.getpid() == owner:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
 
 
 def _as_scale(scale, state_dim: int, dtype: torch.dtype) -> torch.Tensor:

@@ -164,8 +164,10 @@ def test_bad_transform_arguments():
             DMMReward(memory, lam=lam)
     with pytest.raises(TypeError, match="FailureMemory"):
         DMMReward(object())
-    with pytest.raises(TypeError, match="FailureMemory"):
-        FailureRecorder(None)
+    with pytest.raises(TypeError, match="FailureMemory or None"):
+        FailureRecorder("memory")
+    with pytest.raises(ValueError, match="steps_before > 1 needs a memory"):
+        FailureRecorder(None, steps_before=3)
 
 
 def test_wrong_observation_size_is_a_clear_error():

@@ -57,9 +57,9 @@ class PenaltyBackend:
     def __init__(self, memory, mode: str = "auto") -> None:
         self.memory = memory
         self.mode = mode
-        self.generation = 0
         self.cache: IndexCache | None = None
         self.fingerprints = PrefixFingerprints()
+        self._fingerprinted = -1  # the memory version the fingerprints are of
 
     @property
     def mode(self) -> str:
@@ -70,8 +70,8 @@ class PenaltyBackend:
         self._mode = validation.one_of(mode, "penalty_mode", "FailureMemory", PENALTY_MODES)
 
     def invalidate(self) -> None:
-        """Drops the index and every fingerprint (after the points were replaced, not only added to)."""
-        self.generation += 1
+        """Drops the index and every fingerprint (after the points were replaced, not only added to). Other
+        processes sharing the memory see its version change and drop theirs."""
         self.cache = None
         self.fingerprints.reset()
 
@@ -157,6 +157,9 @@ class PenaltyBackend:
 
     def _prints(self) -> torch.Tensor | None:
         m = self.memory
+        if self._fingerprinted != m.version:  # the points were replaced here or in another process
+            self.fingerprints.reset()
+            self._fingerprinted = m.version
         return self.fingerprints.upto(m.states, m.actions, m.weights, int(m.total_added), m.capacity)
 
     # -- geometry: one place that scales the states and joins them with the actions -------------------
@@ -255,7 +258,7 @@ class PenaltyBackend:
         wrapped, it is rebuilt over what the ring holds whenever the tail grows past its limit."""
         m = self.memory
         total = int(m.total_added)
-        key = (self.generation, m.states.data_ptr(), m.dtype, tuple(m.state_scale.tolist()), m.weighted)
+        key = (m.version, m.states.data_ptr(), m.dtype, tuple(m.state_scale.tolist()), m.weighted)
         cache = self.cache
         if cache is not None and total <= m.capacity:
             moved = cache.built_total != self._indexed_until(total)

@@ -5,7 +5,13 @@ memory, the memory holds them, :class:`DMMReward` (:mod:`.reward`) reads them to
 forms of :mod:`.shaping`, with :mod:`.replay_cache` keeping partial penalties in a replay buffer.
 """
 
-from dmm_rl.transforms.predicates import Predicate, failure_mask, reward_below, terminated_not_truncated
+from dmm_rl.transforms.predicates import (
+    Predicate,
+    failure_mask,
+    flagged,
+    reward_below,
+    terminated_not_truncated,
+)
 from dmm_rl.transforms.recorder import FailureRecorder
 from dmm_rl.transforms.replay_cache import CACHE_KEY
 from dmm_rl.transforms.reward import DMMReward
@@ -18,6 +24,7 @@ __all__ = [
     "FailureRecorder",
     "Predicate",
     "failure_mask",
+    "flagged",
     "reward_below",
     "terminated_not_truncated",
 ]

@@ -33,6 +33,17 @@ def reward_below(threshold: float, reward_key: NestedKey = ("next", "reward")) -
     return predicate
 
 
+def flagged(key: NestedKey = ("next", "failure")) -> Predicate:
+    """A predicate that reads the failure mark a :class:`~dmm_rl.FailureRecorder` wrote (in another process,
+    on another machine): for the learner's buffer to add the failures that travelled in the data."""
+
+    def predicate(transition: TensorDictBase) -> torch.Tensor:
+        return transition.get(key)
+
+    predicate.__name__ = f"flagged({key!r})"
+    return predicate
+
+
 def failure_mask(predicate: Predicate, transition: TensorDictBase) -> torch.Tensor:
     """``predicate(transition)`` as a bool mask of the transition's batch shape, or a clear error."""
     failed = predicate(transition)
