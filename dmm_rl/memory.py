@@ -257,6 +257,23 @@ class FailureMemory(nn.Module):
         states = self._check_rows(states, "states", self.state_dim, "penalty_all_actions")
         return self.backend.penalty(states, self._every_action(len(states)))
 
+    def max_over_actions(self, states: torch.Tensor, one_hot: bool = True) -> torch.Tensor:
+        """``max_a P(s, a)`` per state ``[B, state_dim] -> [B]``: over the one-hot actions, or, with
+        ``one_hot=False``, over a continuous action space. There it is exact for the ``"max"`` aggregate
+        (the nearest failure's state kernel: the max is attained at that failure's own action, dense path);
+        the unbounded ``"sum"`` and ``"noisy_or"`` have no such form and raise."""
+        states = self._check_rows(states, "states", self.state_dim, "max_over_actions")
+        if one_hot:
+            return self.backend.penalty(states, self._every_action(len(states))).amax(-1)
+        if self.aggregate != "max":
+            raise ValueError(
+                "FailureMemory.max_over_actions: the max over a continuous action space has a closed form "
+                f"for aggregate='max' only (this memory's is {self.aggregate!r})."
+            )
+        if self.kernel != "gaussian":
+            raise ValueError("FailureMemory.max_over_actions: continuous actions need the gaussian kernel.")
+        return self.backend.state_penalty(states)
+
     def penalty_partial(
         self, states: torch.Tensor, actions: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:

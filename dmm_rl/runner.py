@@ -8,6 +8,7 @@ raises comes back as a :class:`RunError` naming its agent and seed; the others g
 from __future__ import annotations
 
 import dataclasses
+import logging
 import multiprocessing
 import os
 import warnings
@@ -132,8 +133,15 @@ def run_comparison(
     return sorted(results, key=lambda r: (order[r.agent], r.seed))
 
 
+def quiet_torchrl() -> None:
+    """TorchRL's INFO lines ("Initialized LazyTensorStorage ...") off, so that they do not break the
+    progress bars of a comparison (warnings stay)."""
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
 def _outcome(*run_args) -> TrainResult | RunError:
     """:func:`run_one`'s result, or the :class:`RunError` it raised (one failing run stops no other)."""
+    quiet_torchrl()  # also in a worker process
     try:
         return run_one(*run_args)
     except RunError as err:

@@ -138,9 +138,11 @@ class Trainer:
         return result
 
     def close(self) -> None:
-        """Stops the agent's collector, closes the eval env and gives back torch's thread count."""
+        """Stops the agent's collector, closes the eval env and the logger, gives back torch's threads."""
         self.agent.collector.shutdown()
         self.eval_env.close()
+        if self.logger is not None:
+            self.logger.close()
         torch.set_num_threads(self._threads)
 
     def _measure(self, data) -> None:

@@ -356,3 +356,41 @@ def test_the_cartpole_donor_memory_ships_and_loads():
     assert (memory.state_dim, memory.action_dim) == (4, 2) and len(memory) > 100
     assert ((memory.actions[: len(memory)] == 0) | (memory.actions[: len(memory)] == 1)).all()
     assert AGENTS["dmm-warm"].initial_memory == DONOR
+
+
+# -- continuous actions -------------------------------------------------------------------------------------
+def test_potential_on_continuous_actions_takes_the_max_over_the_action_space():
+    """One failure at (s = 0, a = -1.5), sigma 0.5, lam 1: Phi(0) = -max_a P(0, a) = -1 (at a = -1.5), not
+    the penalty of one fixed action (P(0, a = 1) = exp(-12.5))."""
+    memory = FailureMemory(1, 1, sigma=0.5, aggregate="max")
+    memory.add(torch.zeros(1, 1), torch.tensor([[-1.5]]))
+    reward = DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0)
+    states, actions, next_states = torch.zeros(1, 1), torch.tensor([[0.3]]), torch.full((1, 1), 10.0)
+    shaped = reward.shaped(states, actions, torch.zeros(1, 1), next_states)
+    assert shaped.item() == pytest.approx(1.0)  # gamma Phi(10) - Phi(0) = 0 - (-1)
+    assert memory.max_over_actions(torch.tensor([[0.5]]), one_hot=False).item() == pytest.approx(
+        math.exp(-0.5)
+    )
+    summed = FailureMemory(1, 1, sigma=0.5, aggregate="sum")
+    summed.add(torch.zeros(1, 1), torch.tensor([[-1.5]]))
+    with pytest.raises(ValueError, match="closed form for aggregate='max' only"):
+        DMMReward(summed, lam=1.0, shaping="potential").shaped(
+            states, actions, torch.zeros(1, 1), next_states
+        )
+
+
+def test_potential_on_continuous_actions_in_a_replay_buffer():
+    memory = FailureMemory(1, 1, sigma=0.5, aggregate="max")
+    memory.add(torch.zeros(1, 1), torch.tensor([[-1.5]]))
+    data = TensorDict(
+        {
+            "observation": torch.zeros(4, 1),
+            "action": torch.linspace(-1, 1, 4)[:, None],
+            "next": {"observation": torch.full((4, 1), 10.0), "reward": torch.zeros(4, 1)},
+        },
+        [4],
+    )
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=4)
+    buffer.append_transform(DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0))
+    buffer.extend(data)
+    assert torch.allclose(buffer.sample()["next", "reward"], torch.ones(4, 1))

@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from dmm_rl import dqn
-from dmm_rl.config import RunConfig
+from dmm_rl.config import LOGGERS, RunConfig
 from dmm_rl.evidence import Protocol
 from dmm_rl.report import report
 from dmm_rl.run import EnvFactory
@@ -28,6 +28,9 @@ def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argpa
     parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
     parser.add_argument("--out", default=out)
+    parser.add_argument(
+        "--logger", choices=LOGGERS, default="csv", help="TorchRL logger of each run, under <out>/logs"
+    )
     parser.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray")
     parser.add_argument("--ray-address", help="the Ray cluster to use (ray.init(address=...)); default local")
     parser.add_argument(
@@ -69,6 +72,7 @@ def base_config(base: RunConfig, args: argparse.Namespace, target: float) -> Run
         max_frames=args.frames,
         target_return=None if args.no_stop else target,
         log_dir=f"{args.out}/logs",
+        logger=args.logger,
         checkpoint_every=args.checkpoint_every,
     )
 

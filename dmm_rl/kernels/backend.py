@@ -101,6 +101,17 @@ class PenaltyBackend:
         joined = self._joined(states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
         return self._dense(joined).reshape(batch, n_act)
 
+    def state_penalty(self, states: torch.Tensor) -> torch.Tensor:
+        """``max_i w_i exp(-|s - s_i|^2 / (2 sigma^2))`` per state (dense, exact): the "max" aggregate's
+        ``max_a P(s, a)`` over a continuous action space, attained at the nearest failure's own action."""
+        m = self.memory
+        size = len(m)
+        if size == 0 or len(states) == 0:
+            return states.new_zeros(len(states))
+        points = self._with_weight(self._scaled(m.states[:size]), slice(0, size))
+        queries = self._with_weight(self._scaled(states))
+        return self.finish(dense_partial(queries, points, self._inv_two_var(), "max", CHUNK_BYTES))
+
     def finish(self, partial: torch.Tensor) -> torch.Tensor:
         return floor(finish(partial, self.memory.aggregate), len(self.memory), self.memory.dtype)
 

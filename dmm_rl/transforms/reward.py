@@ -92,7 +92,9 @@ class DMMReward(Transform):
     def _shaped(self, states, actions, reward, next_states, cached: TensorDictBase | None) -> torch.Tensor:
         batch = reward.shape[: states.ndim - 1]
         states_q, actions_q, n = self._queries(states, actions, next_states, batch)
-        if cached is not None:
+        if isinstance(actions_q, str):  # the max over a continuous action space: no cached partials
+            p = self.memory.max_over_actions(states_q, one_hot=False)[:, None]
+        elif cached is not None:
             p = self.cache.penalty(cached, states_q, actions_q, n)
         elif actions_q is None:
             p = self.memory.penalty_all_actions(states_q)
@@ -140,6 +142,8 @@ class DMMReward(Transform):
         states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         next_states = tensordict.get(("next", self.observation_key)) if self.form.needs_next_state else None
         states_q, actions_q, n = self._queries(states, actions, next_states, tensordict.batch_size)
+        if isinstance(actions_q, str):
+            return tensordict
         return self.cache.store(tensordict, states_q, actions_q, n)
 
     def transform_output_spec(self, output_spec: Composite) -> Composite:

@@ -48,8 +48,10 @@ class ContrastiveShaping(Shaping):
 
 class PotentialShaping(Shaping):
     """Potential-based shaping (Ng, Harada & Russell 1999): ``term = gamma * Phi(s_t+1) - Phi(s_t)`` with
-    ``Phi(s) = -lam * max_a P(s, a)`` over the one-hot actions. It telescopes over an episode, so the
-    optimal policy is unchanged and, as ``Phi <= 0``, ending early can only cost."""
+    ``Phi(s) = -lam * max_a P(s, a)``: over the one-hot actions, or over a continuous action space (exact
+    for the ``"max"`` aggregate, see :meth:`FailureMemory.max_over_actions`; the others refuse). It
+    telescopes over an episode, so the optimal policy is unchanged and, as ``Phi <= 0``, ending early can
+    only cost."""
 
     name = "potential"
     needs_next_state = True
@@ -60,11 +62,20 @@ class PotentialShaping(Shaping):
     def queries(self, states, actions, next_states):
         if next_states is None:
             raise ValueError("DMMReward: the 'potential' shaping needs the next states.")
-        return torch.cat([states, next_states]), None, 2
+        return torch.cat([states, next_states]), None if is_one_hot(actions) else CONTINUOUS, 2
 
     def term(self, p, actions, lam):
         phi, next_phi = (-lam * p.amax(-1)).chunk(2)
         return self.gamma * next_phi - phi
+
+
+CONTINUOUS = "continuous"  # queries' actions: the max over a continuous action space (not a tensor)
+
+
+def is_one_hot(actions: torch.Tensor) -> bool:
+    """The batch's actions are discrete encodings: every entry 0 or 1, every row with a 1 (a tied greedy
+    row of TorchRL's ``QValueModule`` has two); any other batch is of a continuous action space."""
+    return bool(((actions == 0) | (actions == 1)).all() and actions.any(-1).all())
 
 
 SHAPINGS = ("penalty", "contrastive", "potential")
