@@ -11,11 +11,11 @@ import warnings
 import pytest
 import torch
 from torchrl.collectors import MultiAsyncCollector, MultiSyncCollector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from dmm_rl import FailureMemory, FailureRecorder, flagged, terminated_not_truncated
+from dmm_rl import DMMReward, FailureMemory, FailureRecorder, flagged, terminated_not_truncated
 
 
 def recorded_env(memory: FailureMemory | None) -> TransformedEnv:
@@ -37,9 +37,13 @@ def held(memory: FailureMemory) -> list[tuple]:
     return rows(memory.states[: len(memory)], memory.actions[: len(memory)])
 
 
-def test_parallel_env_workers_write_the_learners_memory():
+@pytest.mark.parametrize("factory", ["partial", "lambda"])
+def test_parallel_env_workers_write_the_learners_memory(factory):
+    """Both ways TorchRL sends a factory to its workers: cloudpickled (a partial), and a lambda, which it
+    wraps in an EnvCreator (that loads the learner's shared buffers into each worker's env)."""
     memory = FailureMemory(4, 2, capacity=10_000).share_memory()
-    env = ParallelEnv(2, functools.partial(recorded_env, memory))
+    make = functools.partial(recorded_env, memory) if factory == "partial" else lambda: recorded_env(memory)
+    env = ParallelEnv(2, make)
     try:
         env.set_seed(0)
         data = env.rollout(300, break_when_any_done=False)
@@ -56,13 +60,18 @@ def test_collector_workers_write_the_learners_memory(collector_class):
         [functools.partial(recorded_env, memory)] * 2, None, frames_per_batch=200, total_frames=1000
     )
     returned = []
+    buffer = TensorDictReplayBuffer(storage=LazyMemmapStorage(2000), batch_size=256)
+    buffer.append_transform(DMMReward(memory, lam=0.5))  # the learner's buffer reads the workers' failures
     try:
         for batch in collector:
             # every failure of a returned batch is in the learner's memory by then
             assert set(failing(batch)) <= set(held(memory))
             returned += failing(batch)
+            buffer.extend(batch.reshape(-1))
     finally:
         collector.shutdown()
+    sample = buffer.sample()
+    assert float((sample["next", "env_reward"] - sample["next", "reward"]).max()) > 0  # penalties are read
     assert returned and len(held(memory)) == len(set(held(memory)))  # none twice
     if collector_class is MultiSyncCollector:
         assert held(memory) == sorted(returned)
@@ -117,11 +126,14 @@ def test_failures_that_travel_in_the_data_make_the_same_memory():
 def test_recorder_specs_hold_in_and_out_of_workers():
     memory = FailureMemory(4, 2).share_memory()
     check_env_specs(recorded_env(memory))
-    env = ParallelEnv(2, functools.partial(recorded_env, memory))
-    try:
-        check_env_specs(env)
-    finally:
-        env.close()
+    for env in (
+        ParallelEnv(2, functools.partial(recorded_env, memory)),
+        TransformedEnv(ParallelEnv(2, functools.partial(GymEnv, "CartPole-v1")), FailureRecorder(memory)),
+    ):
+        try:
+            check_env_specs(env)
+        finally:
+            env.close()
 
 
 def test_a_private_copy_in_another_process_warns_once():
