@@ -9,6 +9,7 @@ counted them (:attr:`TrainResult.failures`). ``results.json`` holds the runs who
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import json
 import math
@@ -146,8 +147,11 @@ _FILES = {
 
 
 def load_results(path: str | os.PathLike) -> tuple[list[TrainResult], str, Protocol | None]:
-    """The runs, title and protocol (None for a file without one) of a ``results.json``."""
-    payload = json.loads(Path(path).read_text())
+    """The runs, title and protocol (None for a file without one) of a ``results.json`` (or of a gzipped
+    ``results.json.gz``, as the curated results are kept)."""
+    path = Path(path)
+    raw = path.read_bytes()
+    payload = json.loads(gzip.decompress(raw) if path.suffix == ".gz" else raw)
     pairs = ("eval_history", "train_episodes", "failure_history")
     runs = [
         TrainResult(**{k: [tuple(p) for p in v] if k in pairs else v for k, v in r.items()})

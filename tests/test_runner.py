@@ -188,3 +188,12 @@ def test_sweep_agents_grid():
     assert grid["dmm[sigma=1,lam=0.25]"].sigma == 1.0 and grid["dmm[sigma=1,lam=0.25]"].lam == 0.25
     assert grid["dmm[sigma=0.1,lam=0.25]"].aggregate == AGENTS["dmm"].aggregate
     assert runner.sweep_agents({"dmm": AGENTS["dmm"]}) == {"dmm": AGENTS["dmm"]}
+
+
+def test_gzipped_results_are_judged_the_same(tmp_path):
+    import gzip
+
+    report.write_outputs([result("dqn", 0, [(2000, 500.0)], 5)], tmp_path, "one", PROTOCOL)
+    packed = tmp_path / "results.json.gz"
+    packed.write_bytes(gzip.compress((tmp_path / "results.json").read_bytes()))
+    assert report.load_results(packed) == report.load_results(tmp_path / "results.json")

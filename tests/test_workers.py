@@ -161,3 +161,20 @@ def test_a_shared_memory_pickles_by_reference_and_a_private_one_by_value():
             copy.add(torch.ones(1, 2), torch.ones(1, 1))
             assert len(copy) == (len(shared) if memory is shared else 1)
     assert len(shared) == 2 and len(private) == 0
+
+
+def rewarded_env(memory: FailureMemory) -> TransformedEnv:
+    return TransformedEnv(GymEnv("CartPole-v1"), DMMReward(memory, lam=0.5))
+
+
+def test_readers_in_workers_see_the_learners_memory_as_it_grows():
+    memory = FailureMemory(4, 2, sigma=100.0, aggregate="max").share_memory()  # a kernel wide as the task
+    env = ParallelEnv(2, functools.partial(rewarded_env, memory))
+    try:
+        before = env.rollout(20, break_when_any_done=False)
+        memory.add(torch.zeros(2, 4), torch.eye(2))  # the learner records, after the workers started
+        after = env.rollout(20, break_when_any_done=False)
+    finally:
+        env.close()
+    assert torch.equal(before["next", "reward"], before["next", "env_reward"])  # nothing to read yet
+    assert (after["next", "reward"] < after["next", "env_reward"]).all()  # the workers read the new points
