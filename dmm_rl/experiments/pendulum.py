@@ -1,7 +1,7 @@
 """Continuous control: SAC vs SAC-DMM on gymnasium's MuJoCo InvertedPendulum-v5 and
 InvertedDoublePendulum-v5 (a failure = the pole falls: a termination).
 
-    dmm-rl compare pendulum --agents sac sac-dmm --num-seeds 10 --frames 10000 --no-stop
+    dmm-rl compare pendulum --agents sac sac-dmm --num-seeds 5 --frames 20000 --no-stop
     dmm-rl compare double-pendulum --agents sac sac-dmm --num-seeds 5 --frames 30000 --no-stop
 
 The same runner, statistics and report as the DQN tasks (:mod:`dmm_rl.experiments.recipe`); the learner is
@@ -46,7 +46,7 @@ SINGLE = Pendulum(
     SACConfig(env_id="InvertedPendulum-v5", eval_every=1000, eval_episodes=3, test_episodes=5),
     {
         "sac": None,
-        "sac-dmm": DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(1.0, 0.2, 1.0, 2.0)),
+        "sac-dmm": DMMConfig(sigma=0.3, lam=0.9, aggregate="max", state_scale=(1.0, 0.2, 1.0, 2.0)),
     },
 )
 # InvertedDoublePendulum-v5: 9 observations of order 1 (x, sines and cosines of both angles, velocities,
