@@ -13,28 +13,23 @@ env factory, whichever way TorchRL pickles it) writes and reads the same points.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import pickle
-import tempfile
-import weakref
-from collections.abc import Iterator, Sequence
-from multiprocessing.reduction import ForkingPickler
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-import torch.multiprocessing  # noqa: F401  (registers torch's shared-memory reductions with ForkingPickler)
 from torch import nn
 
 from dmm_rl import atomic, validation
 from dmm_rl.kernels import AGGREGATES, KERNELS, PENALTY_MODES, PenaltyBackend
+from dmm_rl.shared import SharedAcrossProcesses, same_storage
 
 FORMAT = "dmm_rl.FailureMemory"
 FORMAT_VERSION = 1
 __all__ = ["AGGREGATES", "FORMAT_VERSION", "KERNELS", "PENALTY_MODES", "FailureMemory"]
 
 
-class FailureMemory(nn.Module):
+class FailureMemory(SharedAcrossProcesses, nn.Module):
     """A ring of failure points and the penalty around them (eq. 1 of the paper).
 
     ``P(s, a) = agg_i w_i exp(-(|s / scale - s_i / scale|^2 + |a - a_i|^2) / (2 sigma^2))``. Actions are
@@ -104,7 +99,7 @@ class FailureMemory(nn.Module):
         self.register_buffer("_weighted", torch.zeros((), dtype=torch.bool), persistent=False)
         self.register_buffer("_points_version", torch.zeros((), dtype=torch.long), persistent=False)
         self.home_pid = os.getpid()  # the process that made the memory (a pickled copy keeps it)
-        self._lock_path: str | None = None  # the cross-process lock of a shared memory
+        self._lock_path: str | None = None  # the cross-process lock, once shared
         self.backend = PenaltyBackend(self, penalty_mode)
 
     @property
@@ -133,67 +128,21 @@ class FailureMemory(nn.Module):
         """Changes whenever the points are replaced (clear, load_state_dict, a first weight < 1)."""
         return int(self._points_version)
 
-    @property
-    def is_shared(self) -> bool:
-        """Whether the ring lives in shared memory (:meth:`share_memory`)."""
-        return self.states.is_shared()
-
     def share_memory(self) -> FailureMemory:
-        """Moves the ring and its counters to shared memory and gives them a cross-process lock, so that
-        the copies of this memory in worker processes (``ParallelEnv`` workers, the envs and policies of
-        ``MultiSyncCollector`` / ``MultiAsyncCollector`` workers) write and read the same points: every
-        failure a worker records is in the learner's memory as soon as it is recorded, none lost or twice.
-        Call it before the workers start; CPU only (a CUDA memory is shared by CUDA IPC, without the lock).
-        """
-        super().share_memory()
-        self._ensure_lock()
-        return self
+        """Moves the ring and its counters to shared memory with a cross-process lock
+        (:mod:`dmm_rl.shared`), so that the copies of this memory in worker processes (``ParallelEnv``
+        workers, the envs and policies of ``MultiSyncCollector`` / ``MultiAsyncCollector`` workers) write
+        and read the same points: a failure a worker records is in the learner's memory as soon as it is
+        recorded, none lost or twice. Call it before the workers start. Returns the memory."""
+        return super().share_memory()
 
-    def _ensure_lock(self) -> None:
-        if self._lock_path is None and self.states.device.type == "cpu":
-            fd, path = tempfile.mkstemp(prefix="dmm_rl-memory-", suffix=".lock")
-            os.close(fd)
-            self._lock_path = path
-            weakref.finalize(self, _remove_file, path, os.getpid())
-
-    @contextlib.contextmanager
-    def _writing(self) -> Iterator[None]:
-        """The cross-process lock around a write of a shared memory (nothing for a private one)."""
-        if self._lock_path is None:
-            yield
-            return
-        import fcntl
-
-        with open(self._lock_path, "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
-
-    def __getstate__(self) -> dict:
-        """A pickled copy of a shared memory refers to the same shared buffers (by a handle that any
-        pickler carries, cloudpickle included); the backend's derived index is never pickled."""
+    def _picklable_state(self) -> dict:
         state = self.__dict__.copy()
-        state["backend"] = self.backend.mode
-        if self.is_shared:
-            self._ensure_lock()
-            state["_lock_path"] = self._lock_path
-            state["_buffers"] = {
-                k: _SharedHandle(bytes(ForkingPickler.dumps(v))) if v is not None and v.is_shared() else v
-                for k, v in self._buffers.items()
-            }
+        state["backend"] = self.backend.mode  # the derived index is never pickled
         return state
 
-    def __setstate__(self, state: dict) -> None:
-        state = dict(state)
-        mode = state.pop("backend")
-        state["_buffers"] = {
-            k: pickle.loads(v.blob) if isinstance(v, _SharedHandle) else v
-            for k, v in state["_buffers"].items()
-        }
-        super().__setstate__(state)
-        self.backend = PenaltyBackend(self, mode)
+    def _unpickled(self) -> None:
+        self.backend = PenaltyBackend(self, self.__dict__.pop("backend"))
 
     @property
     def dtype(self) -> torch.dtype:
@@ -400,7 +349,7 @@ class FailureMemory(nn.Module):
         if prefix + "weights" not in state_dict:  # a state_dict from before weights existed: all 1
             state_dict = {**state_dict, prefix + "weights": torch.ones_like(self.weights)}
         mine = {prefix + k: v for k, v in self._buffers.items() if v is not None}
-        same = [_same_storage(mine[k], v) for k, v in state_dict.items() if k in mine]
+        same = [same_storage(mine[k], v) for k, v in state_dict.items() if k in mine]
         if same and all(same):
             return  # its own shared buffers (an EnvCreator's worker loading the learner's): nothing to copy
         with self._writing():
@@ -463,24 +412,6 @@ class FailureMemory(nn.Module):
         if self.kernel == "donut" and bool((weights < 1).any()):
             raise ValueError("FailureMemory.add: the donut kernel takes no weights (all must be 1).")
         return weights
-
-
-class _SharedHandle:
-    """A shared buffer pickled by torch's shared-memory reduction (its bytes: any pickler carries them)."""
-
-    def __init__(self, blob: bytes) -> None:
-        self.blob = blob
-
-
-def _same_storage(a: torch.Tensor, b: torch.Tensor) -> bool:
-    return isinstance(b, torch.Tensor) and a.device == b.device and a.data_ptr() == b.data_ptr()
-
-
-def _remove_file(path: str, owner: int) -> None:
-    """Removes the lock file of a shared memory, in the process that made it only."""
-    if os.getpid() == owner:
-        with contextlib.suppress(OSError):
-            os.unlink(path)
 
 
 def _as_scale(scale, state_dim: int, dtype: torch.dtype) -> torch.Tensor:

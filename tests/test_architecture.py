@@ -12,7 +12,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "dmm_rl"
 # Lower layers never import higher ones: the penalty core, the memory, the transforms, the run layer, the
 # algorithm, runs and their reports, the tasks, the commands.
 LAYERS = [
-    ["validation", "atomic", "greedy", "stats", "kernels"],
+    ["validation", "atomic", "greedy", "stats", "kernels", "shared"],
     ["memory"],
     ["transforms", "exploration", "failure_log"],
     ["config", "checkpoint", "training", "checkpointer", "run", "dmm"],
