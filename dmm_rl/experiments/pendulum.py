@@ -1,7 +1,7 @@
 """Continuous control: SAC vs SAC-DMM on gymnasium's MuJoCo InvertedPendulum-v5 and
 InvertedDoublePendulum-v5 (a failure = the pole falls: a termination).
 
-    dmm-rl compare pendulum --agents sac sac-dmm --num-seeds 5 --frames 20000 --no-stop
+    dmm-rl compare pendulum --agents sac sac-dmm --num-seeds 10 --frames 20000 --no-stop
     dmm-rl compare double-pendulum --agents sac sac-dmm --num-seeds 5 --frames 30000 --no-stop
 
 The same runner, statistics and report as the DQN tasks (:mod:`dmm_rl.experiments.recipe`); the learner is
@@ -42,8 +42,11 @@ SINGLE = Pendulum(
     "pendulum",
     "InvertedPendulum-v5 (SAC)",
     1000.0,
-    10_000,
-    SACConfig(env_id="InvertedPendulum-v5", eval_every=1000, eval_episodes=3, test_episodes=5),
+    20_000,
+    # 64-64 networks: a 4-D state needs no more, and an update costs a quarter of 256-256's
+    SACConfig(
+        env_id="InvertedPendulum-v5", hidden=(64, 64), eval_every=1000, eval_episodes=3, test_episodes=5
+    ),
     {
         "sac": None,
         "sac-dmm": DMMConfig(sigma=0.3, lam=0.9, aggregate="max", state_scale=(1.0, 0.2, 1.0, 2.0)),
@@ -59,6 +62,7 @@ DOUBLE = Pendulum(
     30_000,
     SACConfig(
         env_id="InvertedDoublePendulum-v5",
+        hidden=(128, 128),  # between the single pendulum's 64-64 and SAC's usual 256-256, for 2 cores
         target_return=9100.0,
         eval_every=2500,
         eval_episodes=3,
