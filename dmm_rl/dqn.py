@@ -24,13 +24,12 @@ from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from dmm_rl import run, validation
-from dmm_rl.checkpointer import collection_state, load_collection_state
 from dmm_rl.config import DMMConfig, RunConfig, fingerprint, option
 from dmm_rl.dmm import add_buffer_transforms, make_memory, make_reward_transform, make_training_env
 from dmm_rl.exploration import FailureAwareEGreedy
 from dmm_rl.greedy import FirstMaxQValueActor
 from dmm_rl.memory import FailureMemory
-from dmm_rl.run import EnvFactory
+from dmm_rl.run import Agent, EnvFactory
 from dmm_rl.training import Trainer, TrainResult, evaluate
 
 __all__ = [
@@ -105,7 +104,7 @@ def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> FirstMaxQValueActor:
     return FirstMaxQValueActor(net, in_keys=["observation"], spec=env.action_spec)
 
 
-class DQN:
+class DQN(Agent):
     """DQN or DQN-DMM: its pieces, built in order, and :meth:`learn`, one training step.
 
     Args:
@@ -170,34 +169,16 @@ class DQN:
             logs["dmm/failures_in_memory"] = len(self.memory)
         return logs
 
-    @property
-    def dims(self) -> dict:
+    def extra_state(self) -> dict:
+        """The exploration schedule and the target-update counter."""
         return {
-            "observation": int(self.env.observation_spec["observation"].shape[-1]),
-            "action": int(self.env.action_spec.shape[-1]),
-        }
-
-    def state_dict(self) -> dict:
-        """Everything but the replay buffer's contents: Q-network and target network (the loss), optimizer,
-        exploration, target-update counter, memory, the collector's counters and current observation, and
-        the training env's internal state (:func:`dmm_rl.checkpoint.env_state`)."""
-        return {
-            "loss": self.loss.state_dict(),
-            "optim": self.optim.state_dict(),
             "explore": self.explore.state_dict(),
             "target_updater": {"counter": self.target_updater.counter},
-            "memory": self.memory.state_dict() if self.memory is not None else None,
-            **collection_state(self.collector, self.base_env),
         }
 
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optim.load_state_dict(state["optim"])
+    def load_extra_state(self, state: dict) -> None:
         self.explore.load_state_dict(state["explore"])
         self.target_updater.counter = state["target_updater"]["counter"]
-        if self.memory is not None:
-            self.memory.load_state_dict(state["memory"])
-        load_collection_state(self.collector, self.base_env, state)
 
 
 # -- a run --------------------------------------------------------------------------------------------------

@@ -14,11 +14,51 @@ from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from dmm_rl import checkpoint
 from dmm_rl.checkpoint import CheckpointError
-from dmm_rl.checkpointer import Checkpointer
+from dmm_rl.checkpointer import Checkpointer, collection_state, load_collection_state
 from dmm_rl.config import RunConfig, fingerprint
 from dmm_rl.training import Trainer, TrainResult
 
 EnvFactory = Callable[[], EnvBase]
+
+
+class Agent:
+    """What the run layer needs of an algorithm's pieces: a subclass builds ``env`` (the training env over
+    ``base_env``), ``memory`` (None without DMM), ``actor``, ``collector``, ``buffer``, ``loss`` and ``optim``
+    and defines ``learn(data, frames) -> logs``; this base gives their dims and their state."""
+
+    @property
+    def dims(self) -> dict:
+        return {
+            "observation": int(self.env.observation_spec["observation"].shape[-1]),
+            "action": int(self.env.action_spec.shape[-1]),
+        }
+
+    def state_dict(self) -> dict:
+        """Everything but the replay buffer's contents: the loss's networks (and targets), the optimizer,
+        the memory, the collector's counters and current observation, the training env's internal state,
+        and what :meth:`extra_state` adds."""
+        return {
+            "loss": self.loss.state_dict(),
+            "optim": self.optim.state_dict(),
+            "memory": self.memory.state_dict() if self.memory is not None else None,
+            **collection_state(self.collector, self.base_env),
+            **self.extra_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optim.load_state_dict(state["optim"])
+        if self.memory is not None:
+            self.memory.load_state_dict(state["memory"])
+        load_collection_state(self.collector, self.base_env, state)
+        self.load_extra_state(state)
+
+    def extra_state(self) -> dict:
+        """An algorithm's own state besides the common one (e.g. DQN's exploration schedule)."""
+        return {}
+
+    def load_extra_state(self, state: dict) -> None:
+        """Restores :meth:`extra_state`."""
 
 
 def gym_env(env_id: str) -> EnvBase:

@@ -22,10 +22,9 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from dmm_rl import run, validation
-from dmm_rl.checkpointer import collection_state, load_collection_state
 from dmm_rl.config import RunConfig
 from dmm_rl.dmm import add_buffer_transforms, make_memory, make_training_env
-from dmm_rl.run import EnvFactory
+from dmm_rl.run import Agent, EnvFactory
 from dmm_rl.training import Trainer, TrainResult
 
 __all__ = ["SAC", "SACConfig", "make_trainer", "train"]
@@ -87,7 +86,7 @@ def make_qvalue(hidden: tuple[int, ...]) -> ValueOperator:
     return ValueOperator(net, in_keys=["observation", "action"])
 
 
-class SAC:
+class SAC(Agent):
     """SAC or SAC-DMM: its pieces, built in order, and :meth:`learn`, one training step.
 
     Args:
@@ -157,31 +156,6 @@ class SAC:
         if self.memory is not None:
             logs["dmm/failures_in_memory"] = len(self.memory)
         return logs
-
-    @property
-    def dims(self) -> dict:
-        return {
-            "observation": int(self.env.observation_spec["observation"].shape[-1]),
-            "action": int(self.env.action_spec.shape[-1]),
-        }
-
-    def state_dict(self) -> dict:
-        """Everything but the replay buffer's contents: actor, critics, their targets and the temperature
-        (the loss), optimizer, memory, the collector's counters and current observation, and the training
-        env's internal state."""
-        return {
-            "loss": self.loss.state_dict(),
-            "optim": self.optim.state_dict(),
-            "memory": self.memory.state_dict() if self.memory is not None else None,
-            **collection_state(self.collector, self.base_env),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optim.load_state_dict(state["optim"])
-        if self.memory is not None:
-            self.memory.load_state_dict(state["memory"])
-        load_collection_state(self.collector, self.base_env, state)
 
 
 def make_trainer(
