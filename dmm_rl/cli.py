@@ -2,6 +2,8 @@
 
     dmm-rl compare TASK [--agents ...] [--num-seeds N | --seeds ...] [--frames F] [--backend ray] ...
     dmm-rl import-failures FILE --out MEMORY [--sigma S] [--state-cols ...] [--action-cols ...]
+        [--divide-by ...]
+    dmm-rl export-failures MEMORY --out LOG.csv [--state-cols ...] [--action-col NAME] [--multiply-by ...]
 
 A new subcommand adds its parser in :func:`build_parser` and its function beside the others.
 """
@@ -13,7 +15,8 @@ import sys
 from collections.abc import Sequence
 
 from dmm_rl import experiments
-from dmm_rl.failure_log import load_failures
+from dmm_rl.failure_log import load_failures, write_csv
+from dmm_rl.memory import FailureMemory
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,7 +57,32 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--state-dim", type=int, help="fail unless the file's state has this dim")
     imp.add_argument("--action-dim", type=int, help="fail unless the file's action encoding has this dim")
     imp.add_argument("--format", choices=["csv", "npz", "pt"], help="when the suffix does not say it")
+    imp.add_argument(
+        "--divide-by",
+        type=float,
+        nargs="+",
+        metavar="X",
+        help="divide each state column by X (the sensors' units to the agent's observation units)",
+    )
     imp.set_defaults(run=_import_failures)
+
+    exp = commands.add_parser(
+        "export-failures",
+        help="write a FailureMemory file as a CSV failure log (what import-failures reads)",
+        description="Writes the failures of a FailureMemory file as a CSV with a header, oldest first: the "
+        "states (optionally multiplied back to the sensors' units) and the action, as an index with "
+        "--action-col or as columns a0, a1, ...",
+    )
+    exp.add_argument("memory", metavar="MEMORY", help="a FailureMemory file (.pt)")
+    exp.add_argument("--out", required=True, metavar="LOG", help="the CSV file to write")
+    exp.add_argument("--state-cols", nargs="+", metavar="NAME", help="state column names (default s0 s1 ...)")
+    exp.add_argument(
+        "--action-col", metavar="NAME", help="write a one-hot action as its index in this column"
+    )
+    exp.add_argument(
+        "--multiply-by", type=float, nargs="+", metavar="X", help="multiply each state column by X"
+    )
+    exp.set_defaults(run=_export_failures)
     return parser
 
 
@@ -85,6 +113,7 @@ def _import_failures(args: argparse.Namespace) -> int:
         state_dim=args.state_dim,
         action_dim=args.action_dim,
         file_format=args.format,
+        state_divisor=args.divide_by,
         **kwargs,
     )
     memory.save(args.out)
@@ -92,6 +121,19 @@ def _import_failures(args: argparse.Namespace) -> int:
         f"imported {len(memory)} failures (state_dim {memory.state_dim}, action_dim {memory.action_dim}) "
         f"from {args.file} into {args.out}"
     )
+    return 0
+
+
+def _export_failures(args: argparse.Namespace) -> int:
+    memory = FailureMemory.load(args.memory)
+    rows = write_csv(
+        memory,
+        args.out,
+        state_cols=args.state_cols,
+        action_col=args.action_col,
+        state_multiplier=args.multiply_by,
+    )
+    print(f"exported {rows} failures from {args.memory} into {args.out}")
     return 0
 
 

@@ -11,6 +11,11 @@ one). The formats:
   ``discrete_actions``).
 - ``.pt``: a file written by :meth:`FailureMemory.save`.
 
+A machine logs its sensors in their own units; ``state_divisor`` divides each state column by a number to
+give the agent's observation units (e.g. the peg task's force N, hole, angle deg by its ``SCALE``), so that
+the imported points lie where the agent's own failures do. :func:`write_csv` writes a memory back as such a
+log (the inverse: states multiplied by the same numbers, a discrete action as its index).
+
 Every row is checked (the number of fields, numbers, finiteness, the float range of the memory, the dims asked
 for, the action indices) before anything is stored: a bad file raises a ``ValueError`` naming the file, the
 row and the column, and no memory is made.
@@ -63,6 +68,7 @@ def load_failures(
     state_dim: int | None = None,
     action_dim: int | None = None,
     file_format: str | None = None,
+    state_divisor: Sequence[float] | None = None,
     **memory_kwargs: Any,
 ) -> FailureMemory:
     """Reads the failures of a CSV, NPZ or FailureMemory file into a new :class:`FailureMemory`.
@@ -73,6 +79,8 @@ def load_failures(
         discrete_actions: the number of discrete actions when the action is an index (stored one-hot).
         state_dim, action_dim: the dims the file must have (e.g. your env's); default: whatever it holds.
         file_format: ``"csv"``, ``"npz"`` or ``"pt"``, for a file whose suffix says otherwise.
+        state_divisor: one finite number != 0 per state column (CSV, NPZ): the states are divided by it
+            (sensor units to the agent's observation units); None keeps them as they are.
         **memory_kwargs: for :class:`FailureMemory` (``sigma``, ``state_scale``, ``aggregate``, ``capacity``,
             ...). The capacity defaults to ``max(100_000, rows)``; one smaller than the rows is an error.
 
@@ -89,6 +97,8 @@ def load_failures(
     if discrete_actions is not None:
         validation.integer(discrete_actions, "discrete_actions", "load_failures")
     if kind == "pt":
+        if state_divisor is not None:
+            raise ValueError(f"{path}: state_divisor applies to CSV and NPZ logs, not to a saved memory.")
         dims = {k: v for k, v in (("state_dim", state_dim), ("action_dim", action_dim)) if v is not None}
         try:
             return FailureMemory.load(path, **dims, **memory_kwargs)
@@ -99,6 +109,8 @@ def load_failures(
         table = _read_csv(path, state_cols, action_cols, discrete_actions is not None)
     else:
         table = _read_npz(path, discrete_actions is not None)
+    if state_divisor is not None:
+        table.states = table.states / _divisor(path, state_divisor, table.states.shape[1])
     states, actions = _checked(path, table, discrete_actions, memory_kwargs.get("dtype", torch.float32))
     for name, array, want in (("state", states, state_dim), ("action", actions, action_dim)):
         if want is not None and array.shape[1] != want:
@@ -114,6 +126,64 @@ def load_failures(
     memory = FailureMemory(states.shape[1], actions.shape[1], capacity=capacity, **memory_kwargs)
     memory.add(torch.from_numpy(states), torch.from_numpy(actions))
     return memory
+
+
+def _divisor(path: Path, divisor: Sequence[float], state_dim: int) -> np.ndarray:
+    """``divisor`` as an array of ``state_dim`` finite non-zero numbers, or a ValueError saying why not."""
+    try:
+        values = np.asarray(divisor, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: state_divisor must be numbers, got {divisor!r}.") from None
+    if len(values) != state_dim:
+        raise ValueError(
+            f"{path}: state_divisor has {len(values)} numbers, the states have {state_dim} columns."
+        )
+    if not (np.isfinite(values) & (values != 0)).all():
+        raise ValueError(f"{path}: state_divisor must be finite and non-zero, got {values.tolist()}.")
+    return values
+
+
+def write_csv(
+    memory: FailureMemory,
+    path: str | os.PathLike,
+    *,
+    state_cols: Sequence[str] | None = None,
+    action_col: str | None = None,
+    state_multiplier: Sequence[float] | None = None,
+) -> int:
+    """Writes the failures of ``memory`` as a CSV log that :func:`load_failures` reads back: a header, then
+    one row per failure, oldest first. States are multiplied by ``state_multiplier`` (the observation units
+    back to the sensors'; import with the same numbers as ``state_divisor``); with ``action_col`` the action
+    (one-hot) is written as its index in that one column, else as columns ``a0, a1, ...``. Returns the rows.
+    """
+    path = Path(path)
+    n, slots = len(memory), memory.capacity
+    order = (
+        torch.arange(n) if int(memory.total_added) <= slots else (torch.arange(n) + memory.total_added) % n
+    )
+    states = memory.states[order].double().numpy()
+    actions = memory.actions[order].double().numpy()
+    state_cols = list(state_cols) if state_cols is not None else [f"s{j}" for j in range(memory.state_dim)]
+    if len(state_cols) != memory.state_dim:
+        raise ValueError(f"write_csv: {len(state_cols)} state_cols for a state of dim {memory.state_dim}.")
+    if state_multiplier is not None:
+        states = states * _divisor(path, state_multiplier, memory.state_dim)
+    if action_col is not None:
+        one_hot = ((actions == 0) | (actions == 1)).all(1) & (actions.sum(1) == 1)
+        if not one_hot.all():
+            raise ValueError(
+                "write_csv: action_col needs one-hot actions; write continuous ones as a0, a1, ..."
+            )
+        action_values, action_cols = actions.argmax(1)[:, None], [action_col]
+    else:
+        action_values, action_cols = actions, [f"a{j}" for j in range(memory.action_dim)]
+    rows = [[*(f"{v:.9g}" for v in s), *(f"{v:.9g}" for v in a)] for s, a in zip(states, action_values)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow([*state_cols, *action_cols])
+        writer.writerows(rows)
+    return len(rows)
 
 
 def _checked(

@@ -19,8 +19,10 @@ class DMMReward(Transform):
 
     ``shaping`` picks the form (:mod:`dmm_rl.transforms.shaping`): ``"penalty"`` (the paper's; with its
     unnormalised ``"sum"`` the penalty grows with the failures and can make ending early pay, a bounded
-    aggregate with ``lam`` below the per-step reward cannot), ``"contrastive"`` or ``"potential"``. The env's
-    own reward is kept under ``env_reward_key``. It works in two places:
+    aggregate with ``lam`` below the per-step reward cannot), ``"contrastive"``, ``"potential"`` or ``"cost"``
+    (``reward - lam * c``, ``c`` the transition's own failure mark under ``("next", failure_key)``, written
+    by a :class:`~dmm_rl.FailureRecorder`: no kernel, the memory is not read). The env's own reward is kept
+    under ``env_reward_key``. It works in two places:
 
     * in a ``TransformedEnv``: shaped at collection time, from the memory as it is then;
     * appended to a replay buffer: shaped at sample time from the memory as it is now, from the env's reward
@@ -30,10 +32,11 @@ class DMMReward(Transform):
     Args:
         memory: the memory to read (shared by reference with the recorder; ``clone()`` keeps sharing it).
         lam: the penalty weight lambda (>= 0).
-        shaping: ``"penalty"`` (default), ``"contrastive"`` or ``"potential"``.
+        shaping: ``"penalty"`` (default), ``"contrastive"``, ``"potential"`` or ``"cost"``.
         gamma: the learner's discount, for ``"potential"`` only.
         observation_key, action_key, reward_key: where ``s_t``, ``a_t`` and the reward live.
         env_reward_key: where the unshaped reward is kept.
+        failure_key: the failure mark under ``"next"`` that the ``"cost"`` form reads.
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -56,6 +59,7 @@ class DMMReward(Transform):
         action_key: NestedKey = "action",
         reward_key: NestedKey = "reward",
         env_reward_key: NestedKey = "env_reward",
+        failure_key: NestedKey = "failure",
     ) -> None:
         if not isinstance(memory, FailureMemory):
             raise TypeError(f"DMMReward: memory must be a FailureMemory, got {type(memory).__name__}.")
@@ -72,6 +76,7 @@ class DMMReward(Transform):
         self.action_key = action_key
         self.reward_key = reward_key
         self.env_reward_key = env_reward_key
+        self.failure_key = failure_key
 
     def shaped(
         self,
@@ -110,11 +115,25 @@ class DMMReward(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         reward = next_tensordict.get(self.reward_key)
         next_tensordict.set(self.env_reward_key, reward)
+        if self.form.reads_flag:
+            next_tensordict.set(self.reward_key, self._cost(next_tensordict, reward))
+            return next_tensordict
         states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         next_tensordict.set(
             self.reward_key, self.shaped(states, actions, reward, self._next_states(next_tensordict))
         )
         return next_tensordict
+
+    def _cost(self, nxt: TensorDictBase, reward: torch.Tensor) -> torch.Tensor:
+        """``reward - lam * c`` from the transition's failure mark ``c`` (the ``"cost"`` form)."""
+        flag = nxt.get(self.failure_key, None)
+        if flag is None:
+            raise KeyError(
+                f"DMMReward: the 'cost' shaping reads the failure mark ('next', {self.failure_key!r}) that a "
+                f"FailureRecorder writes (put one before this transform); keys: {list(nxt.keys())}."
+            )
+        term = self.form.term(flag.reshape(reward.shape).to(reward.dtype), None, self.lam)
+        return reward + term.to(reward.dtype)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # env_reward is registered like RewardSum's episode_reward: an observation-spec entry, so it needs a
@@ -129,6 +148,9 @@ class DMMReward(Transform):
         if reward is None:
             reward = nxt.get(self.reward_key)
             nxt.set(self.env_reward_key, reward)
+        if self.form.reads_flag:
+            nxt.set(self.reward_key, self._cost(nxt, reward))
+            return tensordict
         states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         cached = tensordict.get(CACHE_KEY, None)
         nxt.set(self.reward_key, self._shaped(states, actions, reward, self._next_states(nxt), cached))
@@ -137,7 +159,7 @@ class DMMReward(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         """At a replay buffer's ``extend``: keeps each transition's partial penalties (nothing in an env,
         where ``parent`` is set)."""
-        if self.parent is not None or "next" not in tensordict.keys():
+        if self.parent is not None or "next" not in tensordict.keys() or self.form.reads_flag:
             return tensordict
         states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         next_states = tensordict.get(("next", self.observation_key)) if self.form.needs_next_state else None

@@ -16,6 +16,7 @@ class Shaping:
 
     name = "penalty"
     needs_next_state = False
+    reads_flag = False  # the term comes from the transition's failure mark, not from the memory
 
     def queries(
         self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor | None
@@ -69,6 +70,21 @@ class PotentialShaping(Shaping):
         return self.gamma * next_phi - phi
 
 
+class CostShaping(Shaping):
+    """``term = -lam * c_t``, with ``c_t`` the transition's own failure mark (``("next", "failure")``, which a
+    :class:`~dmm_rl.FailureRecorder` writes): the kernel shrunk to the failing transition, Recovery RL's
+    "reward penalty" baseline (Thananjeyan et al. 2021). It asks the memory nothing."""
+
+    name = "cost"
+    reads_flag = True
+
+    def queries(self, states, actions, next_states):
+        raise TypeError("DMMReward: the 'cost' shaping reads the failure mark, not the memory.")
+
+    def term(self, p, actions, lam):
+        return -lam * p.to(lam.dtype)
+
+
 CONTINUOUS = "continuous"  # queries' actions: the max over a continuous action space (not a tensor)
 
 
@@ -78,11 +94,13 @@ def is_one_hot(actions: torch.Tensor) -> bool:
     return bool(((actions == 0) | (actions == 1)).all() and actions.any(-1).all())
 
 
-SHAPINGS = ("penalty", "contrastive", "potential")
+SHAPINGS = ("penalty", "contrastive", "potential", "cost")
 
 
 def make_shaping(name: str, gamma: float) -> Shaping:
     """The strategy named ``name`` (one of :data:`SHAPINGS`)."""
     if name == "potential":
         return PotentialShaping(gamma)
+    if name == "cost":
+        return CostShaping()
     return ContrastiveShaping() if name == "contrastive" else Shaping()

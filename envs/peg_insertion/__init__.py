@@ -6,7 +6,9 @@ is the wrist's force after the push settles, the hole index and the commanded an
 diverges ends the episode as a failure, with a `PhysicsDivergenceWarning`.
 
 - `load()`: the dm_control Environment (suite style: `Physics`, `PegInsertion` task, peg_insertion.xml).
-- `PegInsertionEnv`: TorchRL env, one-hot action of 5; `blocked_attempt`: DMM failure predicate.
+- `PegInsertionEnv`: TorchRL env, one-hot action of 5 (6 with `guarded_push`); failure predicates
+  `blocked_attempt` (every push that does not insert) and `force_above(limit)` (a push above a force limit,
+  which the reward does not price).
 - `PegInsertionGymEnv`: gymnasium env (id "dmm_rl/PegInsertion-v0").
 - `agent_steps_per_second()`: the benchmark of agent steps/s.
 """
@@ -15,6 +17,7 @@ from .bench import agent_steps_per_second
 from .gym_env import PegInsertionGymEnv
 from .task import (
     ACTION_NAMES,
+    GUARDED_ACTION_NAMES,
     HOLE_NAMES,
     OBSERVATION_SCALE,
     PegInsertion,
@@ -23,11 +26,12 @@ from .task import (
     get_model_and_assets,
     load,
 )
-from .torchrl_env import BLOCKED_FORCE, PegInsertionEnv, blocked_attempt, one_hot_to_index
+from .torchrl_env import BLOCKED_FORCE, PegInsertionEnv, blocked_attempt, force_above, one_hot_to_index
 
 __all__ = [
     "ACTION_NAMES",
     "BLOCKED_FORCE",
+    "GUARDED_ACTION_NAMES",
     "HOLE_NAMES",
     "OBSERVATION_SCALE",
     "PegInsertion",
@@ -37,6 +41,7 @@ __all__ = [
     "PhysicsDivergenceWarning",
     "agent_steps_per_second",
     "blocked_attempt",
+    "force_above",
     "get_model_and_assets",
     "load",
     "one_hot_to_index",

@@ -7,17 +7,19 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from .task import ACTION_NAMES, OBSERVATION_BOUNDS, check_action, control, flat_observation, load
+from .task import OBSERVATION_BOUNDS, check_action, control, flat_observation, load
 
 
 class PegInsertionGymEnv(gymnasium.Env):
-    """Discrete(5) actions in the paper's order; a flat float32 observation: force N, hole index, angle deg
-    (plus torque N m and depth mm with extended_observation=True).
+    """Discrete(5) actions in the paper's order (Discrete(6) with guarded_push=True: GUARDED_ACTION_NAMES);
+    a flat float32 observation: force N, hole index, angle deg (plus torque N m and depth mm with
+    extended_observation=True).
 
-    `terminated` means the peg went in (info "success") or the physics diverged (info "diverged": a
-    failure, with reward -step_cost and the last valid observation; see
-    :class:`envs.peg_insertion.PhysicsDivergenceWarning`); `truncated` means the task's step budget
-    (max_steps) ran out, so no TimeLimit wrapper is needed. info carries "success", "diverged", "force",
+    `terminated` means the peg went in (info "success"), the physics diverged (info "diverged": a failure,
+    with reward -step_cost and the last valid observation; see
+    :class:`envs.peg_insertion.PhysicsDivergenceWarning`), or, with safety_stop, a push exceeded force_limit;
+    `truncated` means the task's step budget (max_steps) ran out, so no TimeLimit wrapper is needed. info
+    carries "success", "diverged", "violation" (a push above force_limit without inserting), "force",
     "depth" (m) and "steps". Keyword arguments go to :func:`envs.peg_insertion.load`.
     """
 
@@ -31,7 +33,7 @@ class PegInsertionGymEnv(gymnasium.Env):
         self._env = load(**load_kwargs)
         low, high = np.array(OBSERVATION_BOUNDS[: len(self._env.observation_spec())], dtype=np.float32).T
         self.observation_space = gymnasium.spaces.Box(low, high, dtype=np.float32)
-        self.action_space = gymnasium.spaces.Discrete(len(ACTION_NAMES))
+        self.action_space = gymnasium.spaces.Discrete(self._env.task.num_actions)
 
     @property
     def dm_env(self) -> control.Environment:
@@ -43,6 +45,7 @@ class PegInsertionGymEnv(gymnasium.Env):
         return {
             "success": task.success,
             "diverged": task.diverged,
+            "violation": task.violation,
             "force": task.force,
             "depth": task.depth,
             "steps": task.steps,
@@ -62,7 +65,7 @@ class PegInsertionGymEnv(gymnasium.Env):
         self, action: int | np.integer | np.ndarray
     ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Run one whole motion (lift, move or rotate, push) and return the settled observation."""
-        action = check_action(action)
+        action = check_action(action, self._env.task.num_actions)
         task = self._env.task
         if task.episode_over:
             raise RuntimeError("the peg-insertion episode is over (terminated or truncated); call reset()")

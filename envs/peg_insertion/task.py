@@ -33,7 +33,13 @@ HOLE_NAMES: tuple[str, ...] = ("square", "circle", "triangle")
 """Hole index -> shape; the "hole" observation is this index (0, 1, 2)."""
 
 ACTION_NAMES: tuple[str, ...] = ("rotate_left", "rotate_right", "square_hole", "circle_hole", "triangle_hole")
-"""The paper's five actions, in its order. Left is counter-clockwise seen from above (+2 degrees)."""
+"""The paper's five actions, in its order. Left is counter-clockwise seen from above (+2 degrees). Each ends
+in a guarded push."""
+
+GUARDED_ACTION_NAMES: tuple[str, ...] = (*ACTION_NAMES, "push")
+"""The actions with ``guarded_push=True``: the same five in the same order, which now only move or rotate at
+the hover height (no push), and a sixth, the guarded push itself at the current hole and angle (as a real
+arm's motion primitives keep "move" and "push until force" apart)."""
 
 OBSERVATION_SCALE: tuple[float, ...] = (15.0, 2.0, 44.0, 0.15, 3.0)
 """Typical full range of each observation entry (force N, hole, angle deg, torque N m, depth mm) with the
@@ -378,6 +384,15 @@ class PegInsertion(base.Task):
     per-step cost stays small against the success so that it never pays to end an episode early. Blocked
     pushes get no extra penalty here: telling the agent about failures is DMM's job (see blocked_attempt).
 
+    Force limit (``force_limit`` N, optional): a push that ends above it without inserting is a `violation`
+    (a jam on the chamfer, a slam onto the plate): the reward does not price it (a real arm's force limit is
+    a constraint), and with ``safety_stop`` it ends the episode (terminated, as a real arm's safety stop ends
+    the motion; the default keeps the episode going). As every one of the paper's five actions ends in a
+    push, the best path from a start 14-20 degrees off pushes at 14.5-15 N, as much as a wrong hole, so that
+    no limit separates a slam from the best path; ``guarded_push=True`` makes the push its own (sixth)
+    action and the five others move or rotate at the hover height, so that the best policy pushes once,
+    aligned (about -0.3 N), and meets no violation whatever the limit.
+
     Physics divergence: if MuJoCo flags a bad state during a motion (dm_control raises PhysicsError) or the
     state or a reading turns NaN/inf, the step is a failure: `diverged` is set, the episode terminates
     (discount 0, like an insertion, so the wrappers report terminated=True, but `success` stays False and the
@@ -391,6 +406,12 @@ class PegInsertion(base.Task):
     diverged: bool = False
     divergence: str = ""
     divergences: int = 0
+    guarded_push: bool = False
+    force_limit: float | None = None
+    safety_stop: bool = False
+    action_names: tuple[str, ...] = ACTION_NAMES
+    pushed: bool = False
+    violation: bool = False
 
     def __init__(
         self,
@@ -401,10 +422,16 @@ class PegInsertion(base.Task):
         success_depth: float = _DEFAULT_SUCCESS_DEPTH,
         success_reward: float = 1.0,
         step_cost: float = 0.01,
+        guarded_push: bool = False,
+        force_limit: float | None = None,
+        safety_stop: bool = False,
         random: int | np.random.RandomState | None = None,
     ) -> None:
         """Set up the task; see the class docstring. `hole_yaw_range_deg` > 0 turns the holes by a random
-        yaw in [-hole_yaw_range_deg, hole_yaw_range_deg] each episode, so the right angle is no longer 0."""
+        yaw in [-hole_yaw_range_deg, hole_yaw_range_deg] each episode, so the right angle is no longer 0.
+        `guarded_push` gives the six actions of GUARDED_ACTION_NAMES; `force_limit` (N, > 0) marks a push
+        that ends above it without inserting as a `violation` (not priced in the reward), and
+        `safety_stop` ends the episode on one (a real arm's safety stop)."""
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         if not 0 <= start_angle_range_deg <= ANGLE_LIMIT_DEG:
@@ -415,6 +442,12 @@ class PegInsertion(base.Task):
             raise ValueError(f"hole_yaw_range_deg must be in [0, 45], got {hole_yaw_range_deg}")
         if not 0 < success_depth < PRESS_DEPTH:
             raise ValueError(f"success_depth must be in (0, {PRESS_DEPTH}) m, got {success_depth}")
+        self.force_limit = check_force_limit(force_limit)
+        if safety_stop and self.force_limit is None:
+            raise ValueError("safety_stop needs a force_limit (N): the stop is a push above it")
+        self.guarded_push = bool(guarded_push)
+        self.safety_stop = bool(safety_stop)
+        self.action_names = GUARDED_ACTION_NAMES if self.guarded_push else ACTION_NAMES
         self.max_steps = int(max_steps)
         self.start_angle_range_deg = float(start_angle_range_deg)
         self.hole_yaw_range_deg = float(hole_yaw_range_deg)
@@ -430,6 +463,8 @@ class PegInsertion(base.Task):
         self.diverged = False  # this episode's last step diverged (a failure; the episode is over)
         self.divergence = ""  # what diverged, as in the warning
         self.divergences = 0  # divergences since this task was built
+        self.pushed = False  # the last step pushed (every step does, unless guarded_push)
+        self.violation = False  # the last step pushed above force_limit without inserting
         self.force = 0.0
         self.torque = 0.0
         self.depth = 0.0
@@ -443,9 +478,14 @@ class PegInsertion(base.Task):
 
     @property
     def terminated(self) -> bool:
-        """True when the episode ended before its budget: the peg went in (`success`) or the physics
-        diverged (`diverged`, a failure)."""
-        return self.success or self.diverged
+        """True when the episode ended before its budget: the peg went in (`success`), the physics
+        diverged (`diverged`, a failure), or a push exceeded the force limit with `safety_stop` on."""
+        return self.success or self.diverged or (self.safety_stop and self.violation)
+
+    @property
+    def num_actions(self) -> int:
+        """5 (ACTION_NAMES), or 6 with `guarded_push` (GUARDED_ACTION_NAMES)."""
+        return len(self.action_names)
 
     @property
     def truncated(self) -> bool:
@@ -459,8 +499,8 @@ class PegInsertion(base.Task):
         return self.terminated or self.steps >= self.max_steps
 
     def action_spec(self, physics: Physics) -> specs.DiscreteArray:
-        """One of the five actions of ACTION_NAMES, as an integer."""
-        return specs.DiscreteArray(num_values=len(ACTION_NAMES), dtype=np.int64, name="action")
+        """One of the actions of ACTION_NAMES (GUARDED_ACTION_NAMES with `guarded_push`), as an integer."""
+        return specs.DiscreteArray(num_values=self.num_actions, dtype=np.int64, name="action")
 
     def initialize_episode(self, physics: Physics) -> None:
         """Start at rest, hovering over a random hole at a random even angle (and random hole yaw)."""
@@ -496,13 +536,16 @@ class PegInsertion(base.Task):
         self.success = False
         self.diverged = False
         self.divergence = ""
+        self.pushed = self.violation = False
         self._read(physics)
 
     def before_step(self, action: int | np.integer | np.ndarray, physics: Physics) -> None:
         """Run the whole motion of `action` (lift, move or rotate, guarded push, settle with filtered F/T);
         a divergence on the way makes this step a failure (see the class docstring)."""
-        action = check_action(action)
+        action = check_action(action, self.num_actions)
         last = (self.hole, self.angle_deg, self._wrench)
+        self.pushed = not self.guarded_push or action == len(ACTION_NAMES)
+        self.violation = False
         try:
             self._motion(action, physics)
             bad = physics.nonfinite_state() + ([] if np.isfinite(self._wrench).all() else ["wrist wrench"])
@@ -519,7 +562,7 @@ class PegInsertion(base.Task):
         self.hole, self.angle_deg, self._wrench = last
         warnings.warn(
             f"peg insertion: physics diverged at step {self.steps + 1} of the episode "
-            f"({ACTION_NAMES[action]}; divergence {self.divergences} of this env): {self.divergence}. "
+            f"({self.action_names[action]}; divergence {self.divergences} of this env): {self.divergence}. "
             "The episode ends as a failure.",
             PhysicsDivergenceWarning,
             stacklevel=2,
@@ -530,12 +573,13 @@ class PegInsertion(base.Task):
         physics.forward()
 
     def _motion(self, action: int, physics: Physics) -> None:
-        """The motion itself; raises dm_control's PhysicsError when MuJoCo flags a bad state."""
+        """The motion itself; raises dm_control's PhysicsError when MuJoCo flags a bad state. With
+        `guarded_push` the five first actions stop after step 2 (no push) and the sixth does steps 1 and 3."""
         if action == 0:
             self.angle_deg = min(self.angle_deg + ROTATION_STEP_DEG, ANGLE_LIMIT_DEG)
         elif action == 1:
             self.angle_deg = max(self.angle_deg - ROTATION_STEP_DEG, -ANGLE_LIMIT_DEG)
-        else:
+        elif action < len(ACTION_NAMES):
             self.hole = action - 2
         dt = physics.timestep()
         # 1. Lift: release the press (target := where the peg is), then raise the target to the hover height.
@@ -543,15 +587,18 @@ class PegInsertion(base.Task):
         physics.set_push_target(min(z, HOVER_HEIGHT))
         physics.set_push_velocity(LIFT_SPEED)
         physics.step(max(0, math.ceil((HOVER_HEIGHT - z) / (LIFT_SPEED * dt))) + LIFT_SETTLE_STEPS)
-        # 2. Move to the hole or rotate, holding the height.
         physics.set_push_velocity(0.0)
-        physics.set_wrist_targets(physics.hole_x(self.hole), math.radians(self.angle_deg))
-        physics.step(ROTATE_STEPS if action < 2 else MOVE_STEPS)
-        # 3. The guarded push: the target ramps down at PUSH_SPEED to PRESS_DEPTH below the surface, where the
-        # z actuator's actrange stops it; a blocked peg then reads the spring force kp * (how far it is short)
-        physics.set_push_velocity(-PUSH_SPEED)
-        physics.step(math.ceil((physics.push_target() + PRESS_DEPTH) / (PUSH_SPEED * dt)))
-        physics.set_push_velocity(0.0)
+        if action < len(ACTION_NAMES):
+            # 2. Move to the hole or rotate, holding the height.
+            physics.set_wrist_targets(physics.hole_x(self.hole), math.radians(self.angle_deg))
+            physics.step(ROTATE_STEPS if action < 2 else MOVE_STEPS)
+        if self.pushed:
+            # 3. The guarded push: the target ramps down at PUSH_SPEED to PRESS_DEPTH below the surface, where
+            # the z actuator's actrange stops it; a blocked peg then reads the spring force kp * (how far it
+            # is short)
+            physics.set_push_velocity(-PUSH_SPEED)
+            physics.step(math.ceil((physics.push_target() + PRESS_DEPTH) / (PUSH_SPEED * dt)))
+            physics.set_push_velocity(0.0)
         # 4. Settle, filtering the wrist wrench, and one last substep (the environment itself steps none, so
         # that the whole motion is inside this method's divergence check).
         wrench = np.zeros(6)
@@ -573,6 +620,8 @@ class PegInsertion(base.Task):
         else:
             self._read(physics)
             self.success = self.depth >= self.success_depth
+            limit = self.force_limit
+            self.violation = limit is not None and self.pushed and not self.success and self.force > limit
         super().after_step(physics)
 
     def _read(self, physics: Physics) -> None:
@@ -608,18 +657,31 @@ class PegInsertion(base.Task):
         return None
 
 
-def check_action(action: int | np.integer | np.ndarray) -> int:
-    """Return `action` as an int in [0, 5), or raise a ValueError that says what was wrong."""
+def check_action(action: int | np.integer | np.ndarray, num_actions: int = len(ACTION_NAMES)) -> int:
+    """Return `action` as an int in [0, num_actions) (5, or 6 with a guarded push), or raise a ValueError
+    that says what was wrong."""
+    names = GUARDED_ACTION_NAMES[:num_actions]
     arr = np.asarray(action)
     if arr.size != 1 or not np.issubdtype(arr.dtype, np.integer):
         raise ValueError(
-            f"peg insertion expects one integer action in 0..{len(ACTION_NAMES) - 1} "
-            f"({', '.join(ACTION_NAMES)}), got {action!r}"
+            f"peg insertion expects one integer action in 0..{num_actions - 1} "
+            f"({', '.join(names)}), got {action!r}"
         )
     value = int(arr.reshape(()))
-    if not 0 <= value < len(ACTION_NAMES):
-        raise ValueError(f"peg insertion action must be in 0..{len(ACTION_NAMES) - 1}, got {value}")
+    if not 0 <= value < num_actions:
+        raise ValueError(f"peg insertion action must be in 0..{num_actions - 1}, got {value}")
     return value
+
+
+def check_force_limit(limit: float | None) -> float | None:
+    """`limit` as a float (N), None for none; a ValueError unless it is a finite number > 0."""
+    if limit is None:
+        return None
+    if isinstance(limit, bool) or not isinstance(limit, (int, float, np.integer, np.floating)):
+        raise ValueError(f"force_limit must be a number of newtons > 0 or None, got {limit!r}")
+    if not (math.isfinite(limit) and limit > 0):
+        raise ValueError(f"force_limit must be a finite number of newtons > 0, got {limit}")
+    return float(limit)
 
 
 def flat_observation(observation: collections.OrderedDict) -> np.ndarray:
@@ -635,6 +697,9 @@ def load(
     success_depth: float = _DEFAULT_SUCCESS_DEPTH,
     success_reward: float = 1.0,
     step_cost: float = 0.01,
+    guarded_push: bool = False,
+    force_limit: float | None = None,
+    safety_stop: bool = False,
     clearance: float = 0.0005,
     chamfer: float = 0.0015,
     random: int | np.random.RandomState | None = None,
@@ -647,6 +712,8 @@ def load(
     own (n_sub_steps=0): the task's motion runs every substep, inside its divergence check. An
     `environment_kwargs` n_sub_steps > 0 adds substeps after the motion, outside that check.
     """
+    if check_force_limit(force_limit) is None and safety_stop:
+        raise ValueError("safety_stop needs a force_limit (N): the stop is a push above it")
     if chamfer >= success_depth:
         raise ValueError(
             f"chamfer ({chamfer} m) must be below success_depth ({success_depth} m), or a peg "
@@ -661,6 +728,9 @@ def load(
         success_depth=success_depth,
         success_reward=success_reward,
         step_cost=step_cost,
+        guarded_push=guarded_push,
+        force_limit=force_limit,
+        safety_stop=safety_stop,
         random=random,
     )
     # n_sub_steps=0: the task's before_step runs the whole motion (mj_step of 0 steps is a no-op).
