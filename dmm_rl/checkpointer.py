@@ -74,7 +74,9 @@ class Checkpointer:
 
     def state_dict(self) -> dict:
         t = self.trainer
+        collection = {} if t.collection is None else {"collection": t.collection.state_dict()}
         return {
+            **collection,
             "agent": t.agent.state_dict(),
             "trainer": t.state_dict(),
             "eval_env": {"state": checkpoint.env_state(t.eval_env), "module": t.eval_env.state_dict()},
@@ -90,6 +92,8 @@ class Checkpointer:
         checkpoint.load_env_state(t.eval_env, state["eval_env"]["state"])
         self.cut_logs(state["logs"])
         checkpoint.set_rng_state(state["rng"])
+        if t.collection is not None:
+            t.collection.load_state_dict(state["collection"])
 
     def save(self) -> Path:
         """Writes ``<root>/ckpt-<frames>`` atomically and points ``latest`` at it; returns its folder."""

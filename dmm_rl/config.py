@@ -75,6 +75,9 @@ class RunConfig:
     dmm: DMMConfig | None = None  # None: the plain algorithm
     name: str | None = None  # the agent's name in results; default "<algorithm>" or "dmm"
     num_threads: int = 1  # torch threads: small nets run fastest on one, and seeds run in parallel
+    async_collection: bool = (
+        False  # collect the next batch in a worker process while learning (one batch lag)
+    )
     logger: str = option("csv")  # "csv", "tensorboard" or "wandb" (torchrl.record.loggers)
     log_dir: str | None = option("results/logs")  # logs; None: no logging
     exp_name: str | None = option(None)  # default: "<agent>_seed<seed>"

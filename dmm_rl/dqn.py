@@ -148,7 +148,6 @@ class DQN(Agent):
         ``updates_per_batch`` gradient steps on it; returns what to log."""
         c = self.config
         self.buffer.extend(data)
-        self.explore.step(data.numel())
         logs = {}
         if frames >= c.learning_starts:
             block_loss, samples = 0.0, self.buffer.sample()
@@ -168,6 +167,10 @@ class DQN(Agent):
         if self.memory is not None:
             logs["dmm/failures_in_memory"] = len(self.memory)
         return logs
+
+    def collected(self, data: TensorDictBase) -> None:
+        """The exploration schedule advances by the batch's frames."""
+        self.explore.step(data.numel())
 
     def extra_state(self) -> dict:
         """The exploration schedule and the target-update counter."""

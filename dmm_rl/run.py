@@ -6,6 +6,7 @@ An algorithm module gives an agent class ``Agent(config, base_env)`` (:class:`dm
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable
 
@@ -13,6 +14,7 @@ import torch
 from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
 from dmm_rl import checkpoint
+from dmm_rl.async_collection import AsyncCollection
 from dmm_rl.checkpoint import CheckpointError
 from dmm_rl.checkpointer import Checkpointer, collection_state, load_collection_state
 from dmm_rl.config import RunConfig, fingerprint
@@ -53,6 +55,10 @@ class Agent:
         load_collection_state(self.collector, self.base_env, state)
         self.load_extra_state(state)
 
+    def collected(self, data) -> None:
+        """Collection-side bookkeeping after each batch, before :meth:`learn` (e.g. DQN's exploration
+        schedule); in an asynchronous run the worker's agent does it too."""
+
     def extra_state(self) -> dict:
         """An algorithm's own state besides the common one (e.g. DQN's exploration schedule)."""
         return {}
@@ -83,15 +89,18 @@ def build(
         agent_class: builds the agent from ``(config, base_env)``.
         config: the run's settings.
         make_env: builds a fresh, untransformed env with an ``"observation"`` key; default
-            :func:`gym_env` of ``config.env_id``.
+            :func:`gym_env` of ``config.env_id``. With ``config.async_collection`` the collection worker
+            builds its env with it too, so it must pickle (a module-level function or a partial of one).
         make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
     """
     torch.manual_seed(config.seed)
-    make_env = make_env or (lambda: gym_env(config.env_id))
+    make_env = make_env or functools.partial(gym_env, config.env_id)
     base_env, eval_env = make_env(), (make_eval_env or make_env)()
     base_env.set_seed(config.seed)
     eval_env.set_seed(config.seed + 10_000)
-    trainer = Trainer(config, agent_class(config, base_env), eval_env)
+    agent = agent_class(config, base_env)
+    collection = AsyncCollection(agent_class, config, make_env, agent) if config.async_collection else None
+    trainer = Trainer(config, agent, eval_env, collection)
     try:
         meta = {"dims": trainer.agent.dims, "config": fingerprint(config)}
         Checkpointer(trainer, config.checkpoint_root, meta, keep=config.keep_checkpoints)

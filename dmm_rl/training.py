@@ -79,12 +79,15 @@ class Trainer:
 
     Args:
         config: the run's settings.
-        agent: the algorithm's pieces (``collector``, ``actor``, ``memory``, ``learn``, ``state_dict``).
+        agent: the algorithm's pieces (``collector``, ``actor``, ``memory``, ``collected``, ``learn``,
+            ``state_dict``).
         eval_env: the greedy evaluation and test env.
+        collection: where the batches come from instead of ``agent.collector``: an
+            :class:`~dmm_rl.async_collection.AsyncCollection` (collection overlapped with learning).
     """
 
-    def __init__(self, config: RunConfig, agent: Any, eval_env: EnvBase) -> None:
-        self.config, self.agent, self.eval_env = config, agent, eval_env
+    def __init__(self, config: RunConfig, agent: Any, eval_env: EnvBase, collection: Any = None) -> None:
+        self.config, self.agent, self.eval_env, self.collection = config, agent, eval_env, collection
         self._threads = torch.get_num_threads()
         torch.set_num_threads(config.num_threads)
         self.logger = make_logger(config) if config.log_dir else None
@@ -111,11 +114,13 @@ class Trainer:
             disable=not c.progress,
         )
         start = time.perf_counter() - result.wall_time_s  # a resumed run goes on counting its time
+        batches = self.agent.collector if self.collection is None else self.collection
         try:
-            for data in () if self.finished else self.agent.collector:
+            for data in () if self.finished else batches:
                 data = data.reshape(-1)
                 result.frames += data.numel()
                 self._measure(data)
+                self.agent.collected(data)
                 for name, value in self.agent.learn(data, result.frames).items():
                     if name == "train/loss":
                         result.losses.append(value)
@@ -138,7 +143,10 @@ class Trainer:
         return result
 
     def close(self) -> None:
-        """Stops the agent's collector, closes the eval env and the logger, gives back torch's threads."""
+        """Stops the agent's collector (and the collection worker), closes the eval env and the logger,
+        gives back torch's threads."""
+        if self.collection is not None:
+            self.collection.close()
         self.agent.collector.shutdown()
         self.eval_env.close()
         if self.logger is not None:

@@ -84,7 +84,10 @@ def final_state(root: Path) -> dict:
     del state["trainer"]["loop"]  # the time spent and the next checkpoint's frames differ with the cadence
     for key in ("wall_time_s", "env_steps_per_s"):
         del state["trainer"]["result"][key]
-    for env in (state["agent"]["env"], state["eval_env"]):  # a pickle's bytes depend on object identities
+    envs = [state["agent"]["env"], state["eval_env"]]
+    if "collection" in state:  # an asynchronous run: the worker's env too
+        envs.append(state["collection"]["worker"]["agent"]["env"])
+    for env in envs:  # a pickle's bytes depend on object identities
         env["state"] = pickle.dumps(pickle.loads(env["state"]))
     return state
 
@@ -100,12 +103,16 @@ def warm_memory(path: Path, n: int = 5000) -> str:
     return str(path)
 
 
-@pytest.mark.parametrize("warm", [False, True], ids=["dense", "indexed-cached"])
-def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm):
-    base = SHORT
+@pytest.mark.parametrize(
+    "warm, asynchronous",
+    [(False, False), (True, False), (False, True)],
+    ids=["dense", "indexed-cached", "async"],
+)
+def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm, asynchronous):
+    base = dataclasses.replace(SHORT, async_collection=asynchronous)
     if warm:
         dmm = dataclasses.replace(DMM, capacity=10_000, initial_memory=warm_memory(tmp_path / "warm.pt"))
-        base = dataclasses.replace(SHORT, dmm=dmm)
+        base = dataclasses.replace(base, dmm=dmm)
     # the reference saves once, at its end, so that its whole state can be compared
     ref = train(
         dataclasses.replace(

@@ -18,7 +18,8 @@ from dmm_rl.training import TrainResult
 
 def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argparse.ArgumentParser:
     """The options every task takes: ``--agent``, ``--seeds``/``--num-seeds``, ``--frames``, ``--no-stop``,
-    ``--workers``, ``--out``, ``--backend``, the sweep (``--sigma``, ``--lam``) and the checkpoints."""
+    ``--workers``, ``--async``, ``--out``, ``--backend``, the sweep (``--sigma``, ``--lam``) and the
+    checkpoints."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agent", "--agents", nargs="+", default=["dqn", "dmm"], choices=list(agents))
     seeds = parser.add_mutually_exclusive_group()
@@ -27,6 +28,13 @@ def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argpa
     parser.add_argument("--frames", type=int, default=frames, help="env steps per run at most")
     parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument(
+        "--async",
+        dest="async_collection",
+        action="store_true",
+        help="collect each run's next batch in a worker process while it learns (a policy lag of one batch; "
+        "two cores per run)",
+    )
     parser.add_argument("--out", default=out)
     parser.add_argument(
         "--logger", choices=LOGGERS, default="csv", help="TorchRL logger of each run, under <out>/logs"
@@ -74,6 +82,7 @@ def base_config(base: RunConfig, args: argparse.Namespace, target: float) -> Run
         log_dir=f"{args.out}/logs",
         logger=args.logger,
         checkpoint_every=args.checkpoint_every,
+        async_collection=args.async_collection,
     )
 
 

@@ -1,0 +1,101 @@
+"""Asynchronous collection: a worker process one batch ahead, a policy lag of exactly one batch, the same
+failures in the learner's memory as the worker recorded, deterministic per seed, clear errors."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+
+import pytest
+import torch
+from torchrl.envs import GymEnv
+
+from dmm_rl.async_collection import AsyncCollection, CollectionError
+from dmm_rl.dqn import DQN, DMMConfig, DQNConfig, train
+from dmm_rl.experiments.recipe import base_config, task_parser
+from dmm_rl.run import gym_env
+
+SMALL = DQNConfig(
+    max_frames=768,
+    frames_per_batch=128,
+    learning_starts=0,
+    batch_size=32,
+    updates_per_batch=4,
+    target_update_every=8,
+    buffer_size=2048,
+    eval_every=384,
+    eval_episodes=1,
+    test_episodes=1,
+    hidden=(16, 16),
+    target_return=None,
+    progress=False,
+    log_dir=None,
+    async_collection=True,
+)
+DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", explore_beta=5.0)
+
+
+def test_policy_lag_is_exactly_one_batch():
+    """Batch k's Q-values are those of the weights the learner had after batch k - 2 (the first two
+    batches: the initial weights), not the weights after batch k - 1 that a sequential run would use."""
+    agent = DQN(SMALL, gym_env(SMALL.env_id))
+    collection = AsyncCollection(DQN, SMALL, functools.partial(gym_env, SMALL.env_id), agent)
+    weights, batches = [copy.deepcopy(agent.actor.state_dict())], []
+    try:
+        for data in collection:
+            batches.append(data.reshape(-1))
+            agent.collected(data)
+            agent.learn(data.reshape(-1), 128 * len(batches))
+            weights.append(copy.deepcopy(agent.actor.state_dict()))
+    finally:
+        collection.close()
+    assert len(batches) == 6
+    probe = copy.deepcopy(agent.actor)
+    used = []
+    for data in batches:
+        explained = []
+        for w in weights:
+            probe.load_state_dict(w)
+            with torch.no_grad():
+                values = probe(data.select("observation").clone())["action_value"]
+            explained.append(torch.allclose(values, data["action_value"], rtol=0, atol=1e-6))
+        assert explained.count(True) == 1
+        used.append(explained.index(True))
+    assert used == [0, 0, 1, 2, 3, 4]
+
+
+def test_run_is_deterministic_and_memory_gets_every_worker_failure():
+    config = dataclasses.replace(SMALL, dmm=DMM)
+    first, second = train(config), train(config)
+    for name in ("losses", "train_episodes", "eval_history", "failures", "test_returns"):
+        assert getattr(first, name) == getattr(second, name), name
+    assert first.failures > 0 and len(first.memory) == first.failures == len(first.train_episodes)
+    assert torch.equal(first.memory.states[: len(first.memory)], second.memory.states[: len(second.memory)])
+
+
+class StepFails(GymEnv):
+    """CartPole that raises on its 50th step: in the worker only (the learner's copy never steps)."""
+
+    def _step(self, tensordict):
+        self.steps = getattr(self, "steps", 0) + 1
+        if self.steps == 50:
+            raise RuntimeError("the arm lost power")
+        return super()._step(tensordict)
+
+
+def test_worker_error_is_raised_with_its_traceback():
+    config = dataclasses.replace(SMALL)
+    with pytest.raises(CollectionError, match="(?s)collection worker failed.*the arm lost power"):
+        train(config, make_env=functools.partial(StepFails, "CartPole-v1"))
+
+
+def test_unpicklable_factory_is_refused_clearly():
+    with pytest.raises(ValueError, match="does not pickle"):
+        train(SMALL, make_env=lambda: gym_env("CartPole-v1"))
+
+
+def test_recipes_take_async():
+    parser = task_parser("doc", ["dqn"], frames=100, out="x")
+    assert base_config(DQNConfig(), parser.parse_args(["--async"]), 1.0).async_collection
+    assert not base_config(DQNConfig(), parser.parse_args([]), 1.0).async_collection
