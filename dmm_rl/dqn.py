@@ -69,6 +69,12 @@ class DQNConfig(RunConfig):
     loss_function: str = "smooth_l1"  # SB3 uses the Huber loss
     grad_clip: float = 10.0
     double_dqn: bool = False
+    fused_adam: bool = (
+        False  # torch's fused Adam kernel: faster, equal to Adam to float rounding, not bit for bit
+    )
+    compile: bool = (
+        False  # torch.compile the loss (inductor; its on-disk caches make later runs compile fast)
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -102,6 +108,13 @@ def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> FirstMaxQValueActor:
     maximum (:mod:`dmm_rl.greedy`)."""
     net = MLP(out_features=env.action_spec.shape[-1], num_cells=list(hidden), activation_class=torch.nn.ReLU)
     return FirstMaxQValueActor(net, in_keys=["observation"], spec=env.action_spec)
+
+
+def compile_loss(loss: DQNLoss):
+    """``torch.compile`` of the loss module (the forward; autograd compiles its backward). Inductor keeps
+    its compiled graphs on disk (``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so the cost,
+    about a minute on one core, is paid once per machine and a later run loads them in seconds."""
+    return torch.compile(loss, dynamic=False)
 
 
 class DQN(Agent):
@@ -141,7 +154,8 @@ class DQN(Agent):
         self.loss.make_value_estimator(gamma=c.gamma)
         # torchrl >= 0.15: HardUpdate copies every `value_network_update_interval` step() calls
         self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=c.fused_adam or None)
+        self.compute_loss = compile_loss(self.loss) if c.compile else self.loss
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Stores a collected batch and, once ``frames >= learning_starts``, trains one block of
@@ -155,7 +169,7 @@ class DQN(Agent):
                 shaping = samples["next", "reward"] - samples["next", "env_reward"]
                 logs["dmm/mean_shaping"] = float(shaping.mean())
             for batch in samples.split(c.batch_size):
-                loss_value = self.loss(batch)["loss"]
+                loss_value = self.compute_loss(batch)["loss"]
                 self.optim.zero_grad(set_to_none=True)
                 loss_value.backward()
                 torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.grad_clip)

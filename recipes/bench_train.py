@@ -1,18 +1,25 @@
-"""Training throughput: dmm_rl DQN, DQN-DMM with a pre-filled failure memory, and SB3's DQN, interleaved.
+"""Training throughput: dmm_rl DQN sequential and asynchronous, each speed-up alone, DQN-DMM with a
+pre-filled failure memory, and SB3's DQN, interleaved; and the peg task sequential vs asynchronous.
 
     python recipes/bench_train.py --frames 6144 --rounds 3
+    python recipes/bench_train.py --task peg --frames 4000 --rounds 3
 
-Every contender trains CartPole-v1 for ``--frames`` env steps with the same settings (SB3 rl-zoo's: a 256-256
-MLP, batch 64, 128 gradient steps per 256 env steps, learning starts at 1000) and no evaluation; the
-contenders run in turn (A B C D A B C D ...) so that the ratios hold on a noisy machine. DQN-DMM's memory is
-pre-filled with 1e4 and 1e5 CartPole-like failure points. Prints env steps/s per contender (median over
-rounds) and the ratios; writes results/bench/train.json.
+CartPole: every contender trains CartPole-v1 for ``--frames`` env steps with the same settings (SB3
+rl-zoo's: a 256-256 MLP, batch 64, 128 gradient steps per 256 env steps, learning starts at 1000) and no
+evaluation; the contenders run in turn (A B C ... A B C ...) so that the ratios hold on a noisy machine.
+``dqn`` is the sequential loop; ``+fused`` adds torch's fused Adam, ``+compile`` a compiled loss (its
+compile, from inductor's on-disk cache after the first run, counts in the run's time), ``async`` collects in
+a worker process (two processes: a core each). DQN-DMM (asynchronous, fused) has its memory pre-filled with
+1e4 and 1e5 CartPole-like failure points. The peg task: the recipe's settings (an env step is a whole
+MuJoCo motion), sequential vs asynchronous. Prints env steps/s per contender (median over rounds) and the
+ratios; writes results/bench/train.json (peg: train_peg.json).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import statistics
 import tempfile
 import time
@@ -38,8 +45,8 @@ def prefilled_memory(n: int, path: Path) -> str:
     return str(path)
 
 
-def dmm_rl_run(config: DQNConfig) -> float:
-    return train(config).env_steps_per_s
+def dmm_rl_run(config: DQNConfig, make_env=None) -> float:
+    return train(config, make_env).env_steps_per_s
 
 
 def sb3_run(config: DQNConfig) -> float:
@@ -52,16 +59,69 @@ def sb3_run(config: DQNConfig) -> float:
     return config.max_frames / (time.perf_counter() - start)
 
 
+VARIANTS = {  # name -> DQNConfig fields
+    "dqn": {},
+    "dqn +fused": {"fused_adam": True},
+    "dqn +fused +compile": {"fused_adam": True, "compile": True},
+    "dqn async": {"async_collection": True},
+    "dqn async +fused": {"async_collection": True, "fused_adam": True},
+    "dqn async +fused +compile": {"async_collection": True, "fused_adam": True, "compile": True},
+}
+FASTEST = VARIANTS["dqn async +fused"]  # the DQN-DMM contenders' settings
+
+
+def cartpole_contenders(args: argparse.Namespace, base: DQNConfig, tmp: Path) -> dict:
+    contenders = {
+        name: lambda seed, f=fields: dmm_rl_run(dataclasses.replace(base, seed=seed, **f))
+        for name, fields in VARIANTS.items()
+        if args.compile or "compile" not in fields
+    }
+    for n in args.sizes:
+        dmm = dataclasses.replace(
+            AGENTS["dmm"], capacity=2 * n, initial_memory=prefilled_memory(n, tmp / f"m{n}.pt")
+        )
+        contenders[f"dmm@{n:.0e} async +fused"] = lambda seed, d=dmm: dmm_rl_run(
+            dataclasses.replace(base, seed=seed, dmm=d, **FASTEST)
+        )
+    if not args.no_sb3:
+        contenders["sb3"] = lambda seed: sb3_run(dataclasses.replace(base, seed=seed))
+    return contenders
+
+
+def peg_contenders(args: argparse.Namespace) -> dict:
+    from dmm_rl.experiments import peg_insertion as peg
+
+    make_env = functools.partial(peg.make_env, peg.PegInsertionEnv)
+    base = dataclasses.replace(
+        peg.BASE,
+        max_frames=args.frames,
+        eval_every=10**9,
+        target_return=None,
+        test_episodes=0,
+        log_dir=None,
+        progress=False,
+    )
+    return {
+        name: lambda seed, a=asynchronous: dmm_rl_run(
+            dataclasses.replace(base, seed=seed, async_collection=a), make_env
+        )
+        for name, asynchronous in (("dqn", False), ("dqn async", True))
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument("--task", choices=["cartpole", "peg"], default="cartpole")
     parser.add_argument("--frames", type=int, default=6144)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000], help="pre-filled failures")
     parser.add_argument("--no-sb3", action="store_true")
-    parser.add_argument("--out", default="results/bench/train.json")
+    parser.add_argument("--no-compile", dest="compile", action="store_false", help="leave out +compile")
+    parser.add_argument("--out", help="default results/bench/train.json (peg: train_peg.json)")
     args = parser.parse_args()
+    args.out = args.out or f"results/bench/train{'_peg' if args.task == 'peg' else ''}.json"
     torch.set_num_threads(1)
 
     base = DQNConfig(
@@ -73,16 +133,10 @@ def main() -> None:
         progress=False,
     )
     with tempfile.TemporaryDirectory() as tmp:
-        contenders = {"dqn": lambda seed: dmm_rl_run(dataclasses.replace(base, seed=seed))}
-        for n in args.sizes:
-            dmm = dataclasses.replace(
-                AGENTS["dmm"], capacity=2 * n, initial_memory=prefilled_memory(n, Path(tmp) / f"m{n}.pt")
-            )
-            contenders[f"dmm@{n:.0e}"] = lambda seed, d=dmm: dmm_rl_run(
-                dataclasses.replace(base, seed=seed, dmm=d)
-            )
-        if not args.no_sb3:
-            contenders["sb3"] = lambda seed: sb3_run(dataclasses.replace(base, seed=seed))
+        if args.task == "peg":
+            contenders = peg_contenders(args)
+        else:
+            contenders = cartpole_contenders(args, base, Path(tmp))
         speeds: dict[str, list[float]] = {name: [] for name in contenders}
         for r in range(args.rounds):
             for name, run in contenders.items():
@@ -105,7 +159,7 @@ def main() -> None:
     print(format_table(rows))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_json(out, {"frames": args.frames, "rounds": args.rounds, "rows": rows})
+    atomic.write_json(out, {"task": args.task, "frames": args.frames, "rounds": args.rounds, "rows": rows})
     print("wrote", out)
 
 

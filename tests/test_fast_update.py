@@ -1,0 +1,58 @@
+"""The faster update: torch's fused Adam and a compiled loss train the same network as the default update, to
+float rounding (not bit for bit, which is why both are off by default)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from dmm_rl.dqn import DQN, DQNConfig
+from dmm_rl.run import gym_env
+
+CONFIG = DQNConfig(
+    frames_per_batch=256,
+    learning_starts=0,
+    batch_size=32,
+    updates_per_batch=16,
+    target_update_every=8,
+    buffer_size=4096,
+    hidden=(32, 32),
+    log_dir=None,
+    progress=False,
+)
+
+
+def trained(config: DQNConfig, blocks: int = 4) -> tuple[DQN, list[float]]:
+    """An agent trained on the same collected batches and minibatches for every config (same seed)."""
+    torch.manual_seed(0)
+    env = gym_env(config.env_id)
+    env.set_seed(0)
+    agent = DQN(config, env)
+    losses, frames = [], 0
+    for data in agent.collector:
+        frames += data.numel()
+        agent.collected(data)
+        losses.append(agent.learn(data.reshape(-1), frames)["train/loss"])
+        if len(losses) == blocks:
+            break
+    agent.collector.shutdown()
+    return agent, losses
+
+
+def assert_same_training(fast: DQNConfig) -> None:
+    (ref, ref_losses), (agent, losses) = trained(CONFIG), trained(fast)
+    assert losses == pytest.approx(ref_losses, rel=1e-4)
+    for p, q in zip(ref.loss.parameters(), agent.loss.parameters()):
+        torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_adam_trains_the_same_network():
+    assert trained(dataclasses.replace(CONFIG, fused_adam=True), blocks=1)[0].optim.defaults["fused"]
+    assert_same_training(dataclasses.replace(CONFIG, fused_adam=True))
+
+
+@pytest.mark.slow
+def test_compiled_loss_trains_the_same_network():
+    assert_same_training(dataclasses.replace(CONFIG, compile=True, fused_adam=True))
