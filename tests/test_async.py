@@ -15,6 +15,8 @@ from dmm_rl.async_collection import AsyncCollection, CollectionError
 from dmm_rl.dqn import DQN, DMMConfig, DQNConfig, train
 from dmm_rl.experiments.recipe import base_config, task_parser
 from dmm_rl.run import gym_env
+from dmm_rl.sac import SACConfig
+from dmm_rl.sac import train as train_sac
 
 SMALL = DQNConfig(
     max_frames=768,
@@ -99,3 +101,27 @@ def test_recipes_take_async():
     parser = task_parser("doc", ["dqn"], frames=100, out="x")
     assert base_config(DQNConfig(), parser.parse_args(["--async"]), 1.0).async_collection
     assert not base_config(DQNConfig(), parser.parse_args([]), 1.0).async_collection
+
+
+def test_sac_dmm_collects_asynchronously():
+    """Continuous actions: SAC-DMM on InvertedPendulum-v5, its falls recorded in the worker, learned in the
+    main process."""
+    config = SACConfig(
+        max_frames=300,
+        learning_starts=100,
+        frames_per_batch=50,
+        updates_per_batch=4,
+        batch_size=32,
+        hidden=(32, 32),
+        eval_every=150,
+        eval_episodes=1,
+        test_episodes=1,
+        target_return=None,
+        log_dir=None,
+        progress=False,
+        async_collection=True,
+        dmm=DMMConfig(sigma=0.3, lam=0.5, state_scale=(1.0, 0.2, 1.0, 2.0)),
+    )
+    result = train_sac(config)
+    assert result.frames == 300 and result.losses and result.failures > 0
+    assert len(result.memory) == result.failures
