@@ -10,8 +10,8 @@ steps (CartPole-v1, 256-256 MLP, batch 64). This script times each part on one t
   one frame of dmm_rl's ``Collector`` (env, transforms and the epsilon-greedy ``QValueActor`` policy);
 * one frame of SB3's ``collect_rollouts`` (its env step and policy);
 * a gradient step: TorchRL's ``DQNLoss`` with ``HardUpdate`` as dmm_rl runs it (and with torch's fused Adam
-  kernel), the same update written in plain torch on the same network and batch, and SB3's ``DQN.train``
-  per gradient step.
+  kernel, and with the compiled loss too), the same update written in plain torch on the same network and
+  batch, and SB3's ``DQN.train`` per gradient step.
 
 Prints a table (ms per call, and per 256-step block) and writes JSON: the profile behind the README's
 "Training loop" paragraph, as a command.
@@ -32,7 +32,7 @@ from torchrl.envs import EnvBase, GymEnv, RewardSum, TransformedEnv
 
 from dmm_rl import atomic
 from dmm_rl.compare import format_table
-from dmm_rl.dqn import DQN, DQNConfig, make_trainer
+from dmm_rl.dqn import DQN, DQNConfig, compile_loss, make_trainer
 from dmm_rl.sb3_peer import sb3_kwargs
 
 STEPS, UPDATES = 256, 128  # one training block
@@ -79,19 +79,21 @@ def collector_frame(agent: DQN) -> Callable[[], object]:
     return lambda: agent.buffer.extend(next(frames).reshape(-1))
 
 
-def dqnloss_update(agent: DQN, fused: bool = False) -> Callable[[], object]:
+def dqnloss_update(agent: DQN, fused: bool = False, compiled: bool = False) -> Callable[[], object]:
     """dmm_rl's gradient step as :meth:`dmm_rl.dqn.DQN.learn` runs it: minibatches split from one sampled
     block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``.
-    ``fused``: the same with torch's fused Adam kernel (faster, not bit-identical, so not the default)."""
+    ``fused``: the same with torch's fused Adam kernel (faster, not bit-identical, so not the default);
+    ``compiled``: with the compiled loss of ``DQNConfig(compile=True)`` (compiled before the timing)."""
     c, loss, optim = agent.config, agent.loss, agent.optim
     if fused:
         optim = torch.optim.Adam(loss.parameters(), lr=c.lr, fused=True)
+    compute = compile_loss(loss) if compiled else loss
     batches: list = []
 
     def update() -> None:
         if not batches:
             batches.extend(agent.buffer.sample().split(c.batch_size))
-        value = loss(batches.pop())["loss"]
+        value = compute(batches.pop())["loss"]
         optim.zero_grad(set_to_none=True)
         value.backward()
         torch.nn.utils.clip_grad_norm_(loss.parameters(), c.grad_clip)
@@ -99,6 +101,13 @@ def dqnloss_update(agent: DQN, fused: bool = False) -> Callable[[], object]:
         agent.target_updater.step()
 
     return update
+
+
+def warmed(fn: Callable[[], object], calls: int = 3) -> Callable[[], object]:
+    """``fn`` after a few calls (a compiled function compiles at its first)."""
+    for _ in range(calls):
+        fn()
+    return fn
 
 
 def plain_torch_update(agent: DQN) -> Callable[[], object]:
@@ -173,6 +182,13 @@ def main() -> None:
         ("SB3 collect_rollouts frame", "collection", 1, STEPS, sb3_frames),
         ("dmm_rl DQNLoss update", "update", UPDATES, 1, dqnloss_update(trainer.agent)),
         ("DQNLoss update, fused Adam", "update", UPDATES, 1, dqnloss_update(trainer.agent, fused=True)),
+        (
+            "DQNLoss update, fused Adam, compiled loss",
+            "update",
+            UPDATES,
+            1,
+            warmed(dqnloss_update(trainer.agent, fused=True, compiled=True)),
+        ),
         ("plain torch update, same net", "update", UPDATES, 1, plain_torch_update(trainer.agent)),
         ("SB3 DQN.train update", "update", UPDATES, 1, sb3_update),
     ]
