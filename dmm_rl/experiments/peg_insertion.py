@@ -22,6 +22,15 @@ it prints, per run and per agent, the success rate and the mean score of the fir
 results.json, curves.png (per env step), episodes.png (score and success rate per training episode, the
 paper's Figs. 9-10), evidence.md and evidence.png (IQM and 95% CIs over seeds: :mod:`dmm_rl.evidence`)
 under ``--out``.
+
+The force-limit task (issue 17): ``--force-limit N --guarded-push [--safety-stop]``. A failure is then a
+push that ends above N newtons without inserting (:func:`envs.peg_insertion.force_above`), which the reward
+does not price; ``--guarded-push`` makes the push its own action (the five others move or rotate without
+pushing), so that the best policy meets no violation; ``--safety-stop`` ends the episode on one. The
+agents of this task add ``dqn-cost`` (the violating transition alone penalised by lam: Recovery RL's reward
+penalty), the warm starts (``dmm-warm``, ``dmm-explore-warm``: the memory imported from the CSV machine log
+``FORCE_LOG``, see ``FORCE_DONOR``) and the learned safety critic (``safety-critic``, ``safety-critic-warm``,
+:mod:`dmm_rl.safety`). The episode tables' "blocked" columns (read from the scores) are left out there.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ import dataclasses
 import functools
 import statistics
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import matplotlib
@@ -38,14 +48,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
-from dmm_rl import atomic, stats
+from dmm_rl import atomic, safety, stats
 from dmm_rl.dqn import DMMConfig, DQNConfig
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, run_title, task_parser
 from dmm_rl.report import format_table, moving_average
-from dmm_rl.runner import Agent
+from dmm_rl.runner import Agent, Peer
 from dmm_rl.training import TrainResult
-from envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt
+from envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt, force_above
 
 TASK = {"max_steps": 30, "success_reward": 1.0, "step_cost": 0.01, "start_angle_range_deg": 20.0}
 STARTS = [(hole, float(angle)) for hole in range(3) for angle in range(-20, 21, 2)]  # (hole index, degrees)
@@ -71,11 +81,12 @@ class FixedStartPeg(PegInsertionEnv):
         return TensorDict(obs, batch_size=self.batch_size, device=self.device)
 
 
-def make_env(env_class: type[PegInsertionEnv]) -> TransformedEnv:
-    """The task with its observation divided by SCALE (force, hole and angle all within about [-1, 1])."""
+def make_env(env_class: type[PegInsertionEnv], **options: Any) -> TransformedEnv:
+    """The task with its observation divided by SCALE (force, hole and angle all within about [-1, 1]);
+    ``options`` (guarded_push, force_limit, safety_stop) go to the env."""
     scale = torch.tensor(SCALE)
     norm = ObservationNorm(loc=torch.zeros(3), scale=scale, in_keys=["observation"], standard_normal=True)
-    return TransformedEnv(env_class(**TASK), norm)
+    return TransformedEnv(env_class(**TASK, **options), norm)
 
 
 # The same settings for both agents, sized for episodes of <= 30 steps (~5 when solved) at ~400-500 agent
@@ -118,6 +129,40 @@ AGENTS: dict[str, Agent] = {
 AGENTS["dmm-contrast"] = dataclasses.replace(AGENTS["dmm"], shaping="contrastive")
 AGENTS["dmm-potential"] = dataclasses.replace(AGENTS["dmm"], shaping="potential")
 AGENTS["dmm-explore"] = dataclasses.replace(AGENTS["dmm"], lam=0.0, explore_beta=5.0)
+# Recovery RL's reward penalty: the failing transition alone costs lam (its own failure mark, no kernel)
+AGENTS["dqn-cost"] = dataclasses.replace(AGENTS["dmm"], shaping="cost")
+# Recovery RL's safety critic Q_risk (gamma_risk 0.8): greedy and exploratory actions among Q_risk <= 0.2
+SAFETY = safety.SafetyCriticConfig(eps=0.2, gamma_risk=0.8, hidden=BASE.hidden, lr=BASE.lr)
+AGENTS["safety-critic"] = Peer(functools.partial(safety.train, safety=SAFETY))
+
+# The force-limit task (--force-limit 10 --guarded-push): a violation is a push above 10 N without inserting.
+# Measured (guarded push, default geometry): the square hole reads -0.3 N inserted (0 and +-2 deg), 8.1 N at
+# +-4, 9.7 N at +-6, 11.3 N at +-8, 12.7-15 N beyond; the circle and triangle 14.6-15 N at every angle. So
+# 10 N lets the near misses (4-6 deg off: blocked by the chamfer, a light touch) pass and stops the jams
+# (8 deg and more) and every wrong hole.
+FORCE_LIMIT = 10.0
+# The warm start's failure log: the violations of one "dmm" run on seed 100 (no evaluation seed) on this
+# task, written as a machine's CSV log in the sensors' units (force N, hole, angle deg; the action index)
+# and imported back in the agent's observation units:
+#   dmm-rl compare peg --force-limit 10 --guarded-push --agent dmm --seeds 100 --frames 6000 --no-stop \
+#       --workers 1 --out results/peg_donor --save-memory results/peg_donor
+#   dmm-rl export-failures results/peg_donor/dmm_seed100.pt \
+#       --out dmm_rl/experiments/data/peg_machine_log.csv --state-cols force_N hole angle_deg \
+#       --action-col action --multiply-by 15 2 44
+#   dmm-rl import-failures dmm_rl/experiments/data/peg_machine_log.csv --out FORCE_DONOR \
+#       --state-cols force_N hole angle_deg --action-cols action --discrete-actions 6 --divide-by 15 2 44 \
+#       --sigma 0.0227 --aggregate max
+DATA = Path(__file__).parent / "data"
+FORCE_LOG = str(DATA / "peg_machine_log.csv")
+FORCE_DONOR = str(DATA / "peg_force_limit_donor.pt")
+FORCE_AGENTS: dict[str, Agent] = {
+    **AGENTS,
+    "dmm-warm": dataclasses.replace(AGENTS["dmm"], initial_memory=FORCE_DONOR),
+    "dmm-explore-warm": dataclasses.replace(AGENTS["dmm-explore"], initial_memory=FORCE_DONOR),
+    "safety-critic-warm": Peer(
+        functools.partial(safety.train, safety=dataclasses.replace(SAFETY, initial_log=FORCE_DONOR))
+    ),
+}
 
 
 def episode_failures(score: float) -> int:
@@ -127,16 +172,17 @@ def episode_failures(score: float) -> int:
     return int(steps - success)
 
 
-def episode_row(r: TrainResult) -> dict:
+def episode_row(r: TrainResult, blocked_columns: bool = True) -> dict:
     """Success rate and mean score of the first and the last PAPER_EPISODES training episodes; blocked
-    pushes in all finished episodes (an episode's score gives its steps); episodes until solved."""
+    pushes in all finished episodes (an episode's score gives its steps; left out with
+    ``blocked_columns=False``, where not every step is a blocked push); episodes until solved."""
     scores = np.array([ret for _, ret in r.train_episodes])
     success = scores > 0
     blocked = np.array([episode_failures(score) for score in scores], dtype=int)
     first, last = slice(0, PAPER_EPISODES), slice(-PAPER_EPISODES, None)
     solve, solved = stats.steps_to_solve(r.eval_history, TARGET, r.frames)
     solved_at = sum(f <= solve for f, _ in r.train_episodes) if solved else None
-    return {
+    row = {
         "agent": r.agent,
         "seed": r.seed,
         "episodes": len(scores),
@@ -145,9 +191,10 @@ def episode_row(r: TrainResult) -> dict:
         "score_first175": round(float(scores[first].mean()), 3),
         "success_last175": round(float(success[last].mean()), 3),
         "score_last175": round(float(scores[last].mean()), 3),
-        "blocked": int(blocked.sum()),
-        "blocked_first175": int(blocked[first].sum()),
     }
+    if blocked_columns:
+        row["blocked"], row["blocked_first175"] = int(blocked.sum()), int(blocked[first].sum())
+    return row
 
 
 def mean_rows(rows: list[dict]) -> list[dict]:
@@ -192,18 +239,62 @@ def plot_episodes(results: list[TrainResult], path: str, title: str, window: int
     atomic.save_figure(fig, path)
 
 
+def task_options(args: Any) -> tuple[dict, Any]:
+    """The env options and the failure predicate of the command's task options."""
+    if args.force_limit is None:
+        if args.safety_stop:
+            raise SystemExit("peg: --safety-stop needs --force-limit N")
+        return {"guarded_push": args.guarded_push}, blocked_attempt
+    options = {
+        "guarded_push": args.guarded_push,
+        "force_limit": args.force_limit,
+        "safety_stop": args.safety_stop,
+    }
+    return options, force_above(args.force_limit)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = task_parser(__doc__, AGENTS, frames=20_000, out="results/peg_insertion")
+    parser = task_parser(__doc__, FORCE_AGENTS, frames=20_000, out="results/peg_insertion")
+    parser.add_argument(
+        "--force-limit",
+        type=float,
+        metavar="N",
+        help="a failure is a push above N newtons without inserting (not priced in the reward); "
+        f"the force-limit task uses {FORCE_LIMIT:g}",
+    )
+    parser.add_argument(
+        "--guarded-push", action="store_true", help="the push is its own (sixth) action; moves do not push"
+    )
+    parser.add_argument("--safety-stop", action="store_true", help="a push above the limit ends the episode")
+    parser.add_argument("--save-memory", metavar="DIR", help="save each DMM run's final failure memory")
     args = parser.parse_args(argv)
-    train_env, eval_env = (functools.partial(make_env, c) for c in (PegInsertionEnv, FixedStartPeg))
-    base = base_config(BASE, args, TARGET)
-    results, paths = compare("peg", "Peg insertion", base, AGENTS, args, TARGET, train_env, eval_env)
-    rows = [episode_row(r) for r in results]
+    if args.force_limit is not None and not (args.force_limit > 0 and np.isfinite(args.force_limit)):
+        parser.error(f"--force-limit must be a finite number of newtons > 0, got {args.force_limit}")
+    options, failure = task_options(args)
+    agents = FORCE_AGENTS if args.force_limit is not None and args.guarded_push else AGENTS
+    unknown = [a for a in args.agent if a not in agents]
+    if unknown:
+        parser.error(
+            f"agents {unknown} need the force-limit task with its guarded push "
+            "(--force-limit N --guarded-push)"
+        )
+    train_env, eval_env = (
+        functools.partial(make_env, c, **options) for c in (PegInsertionEnv, FixedStartPeg)
+    )
+    base = dataclasses.replace(base_config(BASE, args, TARGET), failure=failure)
+    title = (
+        "Peg insertion" if args.force_limit is None else f"Peg insertion, force limit {args.force_limit:g} N"
+    )
+    results, paths = compare(
+        "peg", title, base, agents, args, TARGET, train_env, eval_env, memory_dir=args.save_memory
+    )
+    plain = args.force_limit is None and not args.guarded_push
+    rows = [episode_row(r, blocked_columns=plain) for r in results]
     episode_tables = "\n\n".join(format_table(t) for t in (mean_rows(rows), rows))
     print("\n" + episode_tables)
     summary = paths["summary"].read_text() + "\n" + episode_tables + "\n"  # below the standard tables
     atomic.write_text(paths["summary"], summary)
-    plot_episodes(results, f"{args.out}/episodes.png", run_title("Peg insertion", args))
+    plot_episodes(results, f"{args.out}/episodes.png", run_title(title, args))
     print("wrote", f"{args.out}/episodes.png")
 
 

@@ -1,0 +1,340 @@
+"""A learned safety critic as the peer of the failure memory (Recovery RL's Q_risk, Thananjeyan et al. 2021).
+
+``Q_risk(s, a)`` is the discounted probability of a failure (a constraint violation) from ``(s, a)`` on:
+``Q_risk(s, a) = c + (1 - c) * gamma_risk * min_a' Q_risk(s', a')``, with ``c`` the transition's failure
+mark (the run's failure predicate, marked by a :class:`~dmm_rl.FailureRecorder` without a memory). It is
+learned by TD from the same replay buffer as the DQN, with TorchRL's ``DQNLoss`` over a second Q-network that
+holds ``-Q_risk`` (the "reward" is ``-c``, and a failing transition ends the risk's bootstrap), and its own
+``HardUpdate`` target. Recovery RL takes the next action from its safe policy; the minimum over ``a'``
+(what ``DQNLoss`` computes on ``-Q_risk``) is the risk of the safest continuation, which the filtered
+greedy policy takes whenever an action below ``eps`` exists. With a failure log (``initial_log``: a
+FailureMemory file, e.g. from ``dmm-rl import-failures``) the critic is first fitted to it: the logged
+``(s, a)`` at risk 1, the other actions of the logged states at 0 (the log is all that is known to have
+failed there; the kernel memory reads the same data the same way).
+
+The critic acts on both the greedy and the exploratory action: :class:`RiskFilter` keeps the greedy action
+among the actions with ``Q_risk <= eps`` (the least risky one when none is), and :class:`SafeEGreedy` draws
+exploratory actions uniformly among the same ones. :class:`SafeDQN` is :class:`~dmm_rl.dqn.DQN` with these
+pieces; :func:`train` runs it through :func:`dmm_rl.run.train` (the same Trainer, measures and checkpoints),
+and as a :class:`~dmm_rl.runner.Peer` it plugs into any comparison:
+``Peer(functools.partial(safety.train, safety=SafetyCriticConfig(...)))``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, OneHot, TensorDictReplayBuffer
+from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
+from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules import MLP, EGreedyModule
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from dmm_rl import dqn, run, validation
+from dmm_rl.dqn import DQN, DQNConfig, make_actor, random_frames
+from dmm_rl.failure_log import load_failures
+from dmm_rl.greedy import FirstMaxQValueActor, first_max
+from dmm_rl.run import EnvFactory
+from dmm_rl.training import TrainResult
+from dmm_rl.transforms import FailureRecorder
+
+FLAG_KEY = "failure"  # the recorder's mark, under "next"
+SAFE_KEY = "safe_actions"  # the actions the filter allows, for the explorer
+
+
+@dataclass(frozen=True)
+class SafetyCriticConfig:
+    """The safety critic's settings (its learner is the DQN's: the same batch size and updates per batch).
+
+    ``eps``: the largest ``Q_risk`` an action may have to be chosen; ``gamma_risk``: the risk's discount
+    (Recovery RL: about 0.8); ``initial_log``: a failure log to fit first (a FailureMemory file, or any file
+    :func:`dmm_rl.failure_log.load_failures` reads with its defaults), ``pretrain_steps`` Adam steps on it.
+    """
+
+    eps: float = 0.2
+    gamma_risk: float = 0.8
+    hidden: tuple[int, ...] = (64, 64)
+    lr: float = 1e-3
+    target_update_every: int = 100
+    initial_log: str | None = None
+    pretrain_steps: int = 500
+
+    def __post_init__(self) -> None:
+        validation.number(self.eps, "eps", "SafetyCriticConfig", ge=0, le=1)
+        validation.number(self.gamma_risk, "gamma_risk", "SafetyCriticConfig", gt=0, le=1)
+        validation.number(self.lr, "lr", "SafetyCriticConfig", gt=0)
+        validation.integer(self.target_update_every, "target_update_every", "SafetyCriticConfig")
+        validation.integer(self.pretrain_steps, "pretrain_steps", "SafetyCriticConfig", minimum=0)
+
+
+@dataclass
+class SafeDQNConfig(DQNConfig):
+    """A DQN run with a safety critic (:class:`SafetyCriticConfig`)."""
+
+    safety: SafetyCriticConfig = field(default_factory=SafetyCriticConfig)
+
+
+def risk_of(net: torch.nn.Module, states: torch.Tensor) -> torch.Tensor:
+    """``Q_risk`` of every action ``[B, n_actions]``: the critic's network holds ``-Q_risk``."""
+    return -net(states)
+
+
+class RiskFilter(TensorDictModuleBase):
+    """Keeps the greedy action among the actions whose ``Q_risk`` is at most ``eps`` (the least risky
+    action of a state when none is): it reads the Q-values a ``QValueActor`` wrote, writes the filtered
+    greedy one-hot action and the allowed actions (``safe_key``, for :class:`SafeEGreedy`).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> net = torch.nn.Linear(1, 3)
+        >>> _ = torch.nn.init.zeros_(net.weight); _ = net.bias.data.copy_(torch.tensor([-0.9, 0.0, -0.5]))
+        >>> values = torch.tensor([[5.0, 1.0, 2.0]])
+        >>> td = TensorDict({"observation": torch.zeros(1, 1), "action_value": values}, [1])
+        >>> RiskFilter(net, eps=0.2)(td)["action"].tolist()  # action 0 (risk 0.9) and 2 (0.5) are refused
+        [[0, 1, 0]]
+    """
+
+    def __init__(
+        self,
+        risk_net: torch.nn.Module,
+        eps: float,
+        *,
+        observation_key: NestedKey = "observation",
+        action_value_key: NestedKey = "action_value",
+        action_key: NestedKey = "action",
+        safe_key: NestedKey = SAFE_KEY,
+    ) -> None:
+        super().__init__()
+        self.risk_net = risk_net
+        self.eps = validation.number(eps, "eps", "RiskFilter", ge=0)
+        self.observation_key, self.action_value_key = observation_key, action_value_key
+        self.action_key, self.safe_key = action_key, safe_key
+        self.in_keys = [observation_key, action_value_key]
+        self.out_keys = [action_key, safe_key]
+
+    @torch.no_grad()
+    def safe_actions(self, states: torch.Tensor) -> torch.Tensor:
+        """The allowed actions ``[B, n_actions]`` (bool): ``Q_risk <= eps``, or the least risky if none."""
+        risk = risk_of(self.risk_net, states)
+        safe = risk <= self.eps
+        return torch.where(safe.any(-1, keepdim=True), safe, risk == risk.amin(-1, keepdim=True))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        values = tensordict.get(self.action_value_key)
+        safe = self.safe_actions(tensordict.get(self.observation_key))
+        chosen = first_max(values.masked_fill(~safe, float("-inf")))
+        action = tensordict.get(self.action_key)
+        tensordict.set(
+            self.action_key, torch.nn.functional.one_hot(chosen, values.shape[-1]).to(action.dtype)
+        )
+        tensordict.set(self.safe_key, safe)
+        return tensordict
+
+
+class SafeEGreedy(EGreedyModule):
+    """TorchRL's ``EGreedyModule`` whose exploratory actions are drawn uniformly among the actions that
+    :class:`RiskFilter` allows (``safe_key``); it also draws the first ``random_frames`` frames so (a
+    collector's ``init_random_frames`` would draw them uniformly among all actions)."""
+
+    def __init__(
+        self,
+        spec: OneHot,
+        eps_init: float = 1.0,
+        eps_end: float = 0.1,
+        annealing_num_steps: int = 1000,
+        *,
+        random_frames: int = 0,
+        action_key: NestedKey = "action",
+        safe_key: NestedKey = SAFE_KEY,
+    ) -> None:
+        random_frames = validation.integer(random_frames, "random_frames", "SafeEGreedy", minimum=0)
+        super().__init__(spec, eps_init, eps_end, annealing_num_steps, action_key=action_key)
+        self.safe_key = safe_key
+        self.register_buffer("random_frames_left", torch.tensor(random_frames, dtype=torch.long))
+
+    def step(self, frames: int = 1) -> None:
+        """Advances the epsilon schedule and the all-random start by ``frames`` env steps."""
+        self.random_frames_left.sub_(frames).clamp_(min=0)
+        super().step(frames)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        action = tensordict.get(self.action_key)
+        eps = 1.0 if int(self.random_frames_left) > 0 else self.eps
+        explore = torch.rand(action.shape[:-1], device=action.device) < eps
+        if explore.any():
+            safe = tensordict.get(self.safe_key)[explore].reshape(int(explore.sum()), -1)
+            drawn = torch.multinomial(safe.to(torch.float32), 1).squeeze(-1)
+            action = action.clone()
+            action[explore] = torch.nn.functional.one_hot(drawn, action.shape[-1]).to(action.dtype)
+            tensordict.set(self.action_key, action)
+        return tensordict
+
+
+def pretrain(net: torch.nn.Module, log: str, action_dim: int, steps: int, lr: float, seed: int) -> int:
+    """Fits ``Q_risk`` of ``net`` to a failure log: each logged state's logged actions at 1, its other
+    actions at 0 (MSE, Adam, full batch); returns the number of logged states."""
+    memory = load_failures(log)
+    n = len(memory)
+    if n == 0:
+        return 0
+    if memory.action_dim != action_dim:
+        raise ValueError(f"{log}: holds actions of dim {memory.action_dim}, the env has {action_dim}.")
+    states, index = torch.unique(memory.states[:n].float(), dim=0, return_inverse=True)
+    targets = torch.zeros(len(states), action_dim)
+    targets.index_put_((index, first_max(memory.actions[:n])), torch.ones(n), accumulate=False)
+    net(states[:1])  # a lazy MLP takes its input size here, before the optimizer sees its parameters
+    optim = torch.optim.Adam(net.parameters(), lr=lr)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        for _ in range(steps):
+            loss = torch.nn.functional.mse_loss(risk_of(net, states), targets)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+    return len(states)
+
+
+class SafeDQN(DQN):
+    """DQN whose greedy and exploratory actions stay among those a learned safety critic allows.
+
+    The same TorchRL pieces as :class:`~dmm_rl.dqn.DQN` (``QValueActor`` over an ``MLP``, ``Collector``,
+    ``TensorDictReplayBuffer``, ``DQNLoss``, ``HardUpdate``, ``Adam``), a training env whose
+    ``FailureRecorder(None)`` marks the run's failures in the data, and the critic: a second ``QValueActor``
+    over an ``MLP`` holding ``-Q_risk``, its own ``DQNLoss`` (discount ``gamma_risk``), ``HardUpdate`` and
+    ``Adam``, trained on the same samples' failure marks. ``actor`` (what the Trainer evaluates) is the
+    Q-network followed by the :class:`RiskFilter`.
+    """
+
+    def __init__(self, config: SafeDQNConfig, base_env: EnvBase) -> None:
+        self.config = c = config
+        s = c.safety
+        self.base_env = base_env
+        self.memory = None
+        recorder = FailureRecorder(None, c.failure, flag_key=FLAG_KEY)
+        self.env = TransformedEnv(
+            base_env, Compose(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]), recorder)
+        )
+        self.q_actor = make_actor(self.env, c.hidden)
+        action_dim = self.env.action_spec.shape[-1]
+        self.risk_net = MLP(out_features=action_dim, num_cells=list(s.hidden), activation_class=torch.nn.ReLU)
+        self.pretrained_states = (
+            pretrain(self.risk_net, s.initial_log, action_dim, s.pretrain_steps, s.lr, c.seed)
+            if s.initial_log is not None
+            else 0
+        )
+        self.risk_actor = FirstMaxQValueActor(
+            self.risk_net, in_keys=["observation"], spec=self.env.action_spec
+        )
+        self.filter = RiskFilter(self.risk_net, s.eps)
+        self.actor = TensorDictSequential(self.q_actor, self.filter)
+        self.explore = SafeEGreedy(
+            self.env.action_spec,
+            c.eps_init,
+            c.eps_end,
+            c.eps_decay_frames,
+            random_frames=random_frames(c),
+        )
+        self.collector = Collector(
+            self.env,
+            TensorDictSequential(self.q_actor, self.filter, self.explore),
+            frames_per_batch=c.frames_per_batch,
+            total_frames=c.frame_budget,
+            init_random_frames=0,  # SafeEGreedy draws them, among the allowed actions
+            auto_register_policy_transforms=False,
+            track_traj_ids=False,
+        )
+        block_size = c.batch_size * c.updates_per_batch
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.buffer_size), batch_size=block_size)
+        self.loss = DQNLoss(
+            self.q_actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
+        )
+        self.loss.make_value_estimator(gamma=c.gamma)
+        self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=c.fused_adam or None)
+        self.compute_loss = dqn.compile_loss(self.loss) if c.compile else self.loss
+        # the critic: DQNLoss on -Q_risk, so that its max over the next actions is the least risk
+        self.risk_loss = DQNLoss(self.risk_actor, loss_function=c.loss_function, delay_value=True)
+        self.risk_loss.make_value_estimator(gamma=s.gamma_risk)
+        self.risk_updater = HardUpdate(self.risk_loss, value_network_update_interval=s.target_update_every)
+        self.risk_optim = torch.optim.Adam(self.risk_loss.parameters(), lr=s.lr)
+
+    @staticmethod
+    def risk_batch(batch: TensorDictBase) -> TensorDict:
+        """The critic's view of a batch of transitions: reward ``-c``, and a failing transition terminal
+        (its risk is 1, not bootstrapped); the DQN's own keys are not touched."""
+        nxt = batch.get("next")
+        failed = nxt.get(FLAG_KEY).reshape(nxt.get("terminated").shape)
+        terminated = nxt.get("terminated") | failed
+        return TensorDict(
+            {
+                "observation": batch.get("observation"),
+                "action": batch.get("action"),
+                "next": {
+                    "observation": nxt.get("observation"),
+                    "reward": -failed.to(nxt.get("reward").dtype),
+                    "terminated": terminated,
+                    "done": nxt.get("done") | failed,
+                    "truncated": nxt.get("truncated"),
+                },
+            },
+            batch.batch_size,
+        )
+
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        """DQN's step (:meth:`DQN.learn`), then one block of the critic's TD steps on a fresh sample."""
+        logs = super().learn(data, frames)
+        c = self.config
+        if frames >= c.learning_starts:
+            block_loss = 0.0
+            for batch in self.buffer.sample().split(c.batch_size):
+                loss_value = self.risk_loss(self.risk_batch(batch))["loss"]
+                self.risk_optim.zero_grad(set_to_none=True)
+                loss_value.backward()
+                torch.nn.utils.clip_grad_norm_(self.risk_loss.parameters(), c.grad_clip)
+                self.risk_optim.step()
+                self.risk_updater.step()
+                block_loss += loss_value.detach()
+            logs["safety/loss"] = float(block_loss) / c.updates_per_batch
+        return logs
+
+    def extra_state(self) -> dict:
+        """DQN's, and the critic's networks, optimizer and target counter."""
+        return {
+            **super().extra_state(),
+            "risk_loss": self.risk_loss.state_dict(),
+            "risk_optim": self.risk_optim.state_dict(),
+            "risk_updater": {"counter": self.risk_updater.counter},
+        }
+
+    def load_extra_state(self, state: dict) -> None:
+        super().load_extra_state(state)
+        self.risk_loss.load_state_dict(state["risk_loss"])
+        self.risk_optim.load_state_dict(state["risk_optim"])
+        self.risk_updater.counter = state["risk_updater"]["counter"]
+
+
+def train(
+    config: DQNConfig,
+    make_env: EnvFactory | None = None,
+    make_eval_env: EnvFactory | None = None,
+    resume: str | os.PathLike | None = None,
+    *,
+    safety: SafetyCriticConfig | None = None,
+) -> TrainResult:
+    """Trains one :class:`SafeDQN` on ``config``'s settings (a :class:`~dmm_rl.dqn.DQNConfig`, e.g. a task's
+    base config; its ``dmm`` is ignored) and ``safety``'s; the signature of a
+    :class:`~dmm_rl.runner.Peer`."""
+    fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(DQNConfig)}
+    fields["dmm"] = None
+    safe = SafeDQNConfig(**fields, safety=safety or SafetyCriticConfig())
+    return run.train(SafeDQN, safe, make_env, make_eval_env, resume)
