@@ -131,10 +131,9 @@ class RiskFilter(TensorDictModuleBase):
         values = tensordict.get(self.action_value_key)
         safe = self.safe_actions(tensordict.get(self.observation_key))
         chosen = first_max(values.masked_fill(~safe, float("-inf")))
-        action = tensordict.get(self.action_key)
-        tensordict.set(
-            self.action_key, torch.nn.functional.one_hot(chosen, values.shape[-1]).to(action.dtype)
-        )
+        action = tensordict.get(self.action_key, None)
+        dtype = torch.long if action is None else action.dtype
+        tensordict.set(self.action_key, torch.nn.functional.one_hot(chosen, values.shape[-1]).to(dtype))
         tensordict.set(self.safe_key, safe)
         return tensordict
 

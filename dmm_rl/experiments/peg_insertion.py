@@ -197,6 +197,41 @@ def episode_row(r: TrainResult, blocked_columns: bool = True) -> dict:
     return row
 
 
+def violation_rows(results: Sequence[TrainResult], baseline: str = "dqn") -> list[dict]:
+    """The force-limit task's table: per agent, IQM [95% bootstrap CI] over seeds of the training
+    successes (finished episodes that inserted), the violations (the run's failures) and Recovery RL's
+    ratio, successes per violation (per run: successes / max(violations, 1)), with P(higher ratio than
+    ``baseline``) [CI] and P(fewer violations) [CI]."""
+    per_run = {}
+    for r in results:
+        successes = sum(score > 0 for _, score in r.train_episodes)
+        per_run.setdefault(r.agent, []).append((successes, r.failures, successes / max(r.failures, 1)))
+
+    def interval(values: list[float], digits: int) -> str:
+        est = stats.interval_estimate(values, "iqm")
+        return f"{est['point']:.{digits}f} [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"
+
+    base = per_run.get(baseline)
+    rows = []
+    for agent, runs in per_run.items():
+        successes, violations, ratio = (list(column) for column in zip(*runs))
+        row = {
+            "agent": agent,
+            "runs": len(runs),
+            "successes": interval(successes, 0),
+            "violations": interval(violations, 0),
+            "successes_per_violation": interval(ratio, 2),
+        }
+        if base is not None and agent != baseline:
+            for name, i, higher in (("ratio", 2, True), ("violations", 1, False)):
+                p = stats.probability_of_improvement(
+                    [run[i] for run in runs], [run[i] for run in base], higher_is_better=higher
+                )
+                row[f"p_better_{name}"] = f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
+        rows.append(row)
+    return rows
+
+
 def mean_rows(rows: list[dict]) -> list[dict]:
     """Per agent: each numeric column of episode_row as "mean +- sd" over the seeds."""
     out = []
@@ -290,7 +325,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     plain = args.force_limit is None and not args.guarded_push
     rows = [episode_row(r, blocked_columns=plain) for r in results]
-    episode_tables = "\n\n".join(format_table(t) for t in (mean_rows(rows), rows))
+    tables = (mean_rows(rows), rows)
+    if args.force_limit is not None:
+        tables = (violation_rows(results), *tables)
+    episode_tables = "\n\n".join(format_table(t) for t in tables)
     print("\n" + episode_tables)
     summary = paths["summary"].read_text() + "\n" + episode_tables + "\n"  # below the standard tables
     atomic.write_text(paths["summary"], summary)

@@ -1,0 +1,30 @@
+"""The force-limit peg table (issue 17) from saved comparisons: successes, violations and successes per
+violation (Recovery RL's ratio) per agent, IQM [95% CI] over seeds, P(better than DQN).
+
+    python recipes/peg_force_limit.py results/a/results.json results/b/results.json --out DIR
+
+Reads results.json or results.json.gz files (merged, as ``python -m dmm_rl.compare`` does; run that for the
+standard tables and figures) and writes ``DIR/violations.md``.
+"""
+
+import argparse
+from pathlib import Path
+
+from dmm_rl import atomic
+from dmm_rl.experiments.peg_insertion import violation_rows
+from dmm_rl.report import format_table, merge_results
+
+parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+parser.add_argument("results", nargs="+", help="results.json(.gz) files of peg --force-limit comparisons")
+parser.add_argument("--out", required=True, help="folder for violations.md")
+parser.add_argument("--agents", nargs="+", help="keep only these agents, in this order")
+args = parser.parse_args()
+
+results, title, _ = merge_results(args.results)
+if args.agents is not None:
+    results = sorted((r for r in results if r.agent in args.agents), key=lambda r: args.agents.index(r.agent))
+table = format_table(violation_rows(results))
+print(table)
+Path(args.out).mkdir(parents=True, exist_ok=True)
+atomic.write_text(Path(args.out) / "violations.md", f"# {title}: violations\n\n{table}\n")
+print("wrote", Path(args.out) / "violations.md")
