@@ -11,7 +11,8 @@ import pytest
 import torch
 from torchrl.envs import GymEnv
 
-from dmm_rl.async_collection import AsyncCollection, CollectionError
+from dmm_rl import FailureMemory
+from dmm_rl.async_collection import AsyncCollection, CollectionError, new_failures
 from dmm_rl.dqn import DQN, DMMConfig, DQNConfig, train
 from dmm_rl.experiments.recipe import base_config, task_parser
 from dmm_rl.run import gym_env
@@ -125,3 +126,16 @@ def test_sac_dmm_collects_asynchronously():
     result = train_sac(config)
     assert result.frames == 300 and result.losses and result.failures > 0
     assert len(result.memory) == result.failures
+
+
+def test_new_failures_follow_the_ring_and_refuse_an_overflow():
+    memory = FailureMemory(2, 2, capacity=4)
+    memory.add(torch.zeros(3, 2), torch.eye(2)[[0, 1, 0]])
+    before = int(memory.total_added)
+    memory.add(torch.tensor([[1.0, 1.0], [2.0, 2.0]]), torch.eye(2)[[1, 1]], torch.tensor([1.0, 0.5]))
+    states, actions, weights = new_failures(memory, before)  # slots 3 and 0: across the ring's end
+    assert states.tolist() == [[1.0, 1.0], [2.0, 2.0]] and weights.tolist() == [1.0, 0.5]
+    assert actions.tolist() == [[0.0, 1.0], [0.0, 1.0]]
+    assert new_failures(memory, int(memory.total_added)) is None and new_failures(None, 0) is None
+    with pytest.raises(CollectionError, match="overflow the memory's capacity 4"):
+        new_failures(memory, 0)
