@@ -16,6 +16,7 @@ streams): a resumed run is the uninterrupted one, bit for bit on CPU.
 from __future__ import annotations
 
 import multiprocessing
+import pickle
 import random
 import traceback
 from collections.abc import Callable, Iterator
@@ -52,6 +53,15 @@ def new_failures(memory: FailureMemory | None, total_before: int) -> Failures:
     return memory.states[slots].clone(), memory.actions[slots].clone(), memory.weights[slots].clone()
 
 
+def _send(connection, message: tuple) -> None:
+    """Pickles to bytes (tensors copied): cheaper for small batches than sharing each tensor's storage."""
+    connection.send_bytes(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _recv(connection) -> tuple:
+    return pickle.loads(connection.recv_bytes())
+
+
 def _worker(connection, agent_class: type, config: RunConfig, make_env: Callable) -> None:
     """The worker's loop: builds the agent, then answers "collect", "state", "load" and "close"."""
     try:
@@ -63,27 +73,27 @@ def _worker(connection, agent_class: type, config: RunConfig, make_env: Callable
         base_env.set_seed(config.seed)
         agent = agent_class(config, base_env)
         batches = iter(agent.collector)
-        connection.send(("ready", None))
+        _send(connection, ("ready", None))
         while True:
-            command, payload = connection.recv()
+            command, payload = _recv(connection)
             if command == "collect":
                 agent.actor.load_state_dict(payload)
                 before = int(agent.memory.total_added) if agent.memory is not None else 0
                 data = next(batches)
                 agent.collected(data)
-                connection.send(("batch", (data, new_failures(agent.memory, before))))
+                _send(connection, ("batch", (data, new_failures(agent.memory, before))))
             elif command == "state":
-                connection.send(("state", {"agent": agent.state_dict(), "rng": checkpoint.rng_state()}))
+                _send(connection, ("state", {"agent": agent.state_dict(), "rng": checkpoint.rng_state()}))
             elif command == "load":
                 agent.load_state_dict(payload["agent"])
                 checkpoint.set_rng_state(payload["rng"])
-                connection.send(("loaded", None))
+                _send(connection, ("loaded", None))
             elif command == "close":
                 agent.collector.shutdown()
                 base_env.close()
                 return
     except Exception:  # noqa: BLE001 - everything goes back to the learner, which raises it
-        connection.send(("error", traceback.format_exc()))
+        _send(connection, ("error", traceback.format_exc()))
 
 
 class AsyncCollection:
@@ -135,7 +145,7 @@ class AsyncCollection:
             yield data
 
     def _request(self) -> None:
-        self._connection.send(("collect", self.agent.actor.state_dict()))
+        _send(self._connection, ("collect", self.agent.actor.state_dict()))
         self.requested += 1
         self.in_flight = True
 
@@ -146,7 +156,7 @@ class AsyncCollection:
 
     def _expect(self, reply: str) -> Any:
         try:
-            kind, payload = self._connection.recv()
+            kind, payload = _recv(self._connection)
         except (EOFError, OSError):
             self._process.join(timeout=5)
             raise CollectionError(
@@ -163,7 +173,7 @@ class AsyncCollection:
         """The worker's state after the batch in flight (waited for) and that batch, not yet learned."""
         if self.in_flight:
             self.pending = self._receive()
-        self._connection.send(("state", None))
+        _send(self._connection, ("state", None))
         pending = None
         if self.pending is not None:
             data, failures = self.pending
@@ -178,7 +188,7 @@ class AsyncCollection:
     def load_state_dict(self, state: dict) -> None:
         if self.in_flight:  # a batch asked for before the load belongs to the old state
             self._receive()
-        self._connection.send(("load", state["worker"]))
+        _send(self._connection, ("load", state["worker"]))
         self._expect("loaded")
         pending = state["pending"]
         self.pending = None
@@ -194,7 +204,7 @@ class AsyncCollection:
         try:
             if self.in_flight:
                 self._receive()
-            self._connection.send(("close", None))
+            _send(self._connection, ("close", None))
         except (CollectionError, OSError):
             pass
         self._process.join(timeout=30)

@@ -119,6 +119,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000], help="pre-filled failures")
     parser.add_argument("--no-sb3", action="store_true")
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="leave out +compile")
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these contenders (and dqn)")
     parser.add_argument("--out", help="default results/bench/train.json (peg: train_peg.json)")
     args = parser.parse_args()
     args.out = args.out or f"results/bench/train{'_peg' if args.task == 'peg' else ''}.json"
@@ -137,6 +138,11 @@ def main() -> None:
             contenders = peg_contenders(args)
         else:
             contenders = cartpole_contenders(args, base, Path(tmp))
+        if args.only:
+            unknown = sorted(set(args.only) - set(contenders))
+            if unknown:
+                parser.error(f"--only: no contenders {unknown}; they are {list(contenders)}")
+            contenders = {n: run for n, run in contenders.items() if n == "dqn" or n in args.only}
         speeds: dict[str, list[float]] = {name: [] for name in contenders}
         for r in range(args.rounds):
             for name, run in contenders.items():
