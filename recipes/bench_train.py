@@ -45,6 +45,19 @@ def prefilled_memory(n: int, path: Path) -> str:
     return str(path)
 
 
+def timed(config: DQNConfig, frames: int) -> DQNConfig:
+    """``config`` as a throughput run: ``frames`` env steps, no evaluation, no test, no logs, no bar."""
+    return dataclasses.replace(
+        config,
+        max_frames=frames,
+        eval_every=10**9,
+        target_return=None,
+        test_episodes=0,
+        log_dir=None,
+        progress=False,
+    )
+
+
 def dmm_rl_run(config: DQNConfig, make_env=None) -> float:
     return train(config, make_env).env_steps_per_s
 
@@ -92,15 +105,7 @@ def peg_contenders(args: argparse.Namespace) -> dict:
     from dmm_rl.experiments import peg_insertion as peg
 
     make_env = functools.partial(peg.make_env, peg.PegInsertionEnv)
-    base = dataclasses.replace(
-        peg.BASE,
-        max_frames=args.frames,
-        eval_every=10**9,
-        target_return=None,
-        test_episodes=0,
-        log_dir=None,
-        progress=False,
-    )
+    base = timed(peg.BASE, args.frames)
     return {
         name: lambda seed, a=asynchronous: dmm_rl_run(
             dataclasses.replace(base, seed=seed, async_collection=a), make_env
@@ -125,14 +130,7 @@ def main() -> None:
     args.out = args.out or f"results/bench/train{'_peg' if args.task == 'peg' else ''}.json"
     torch.set_num_threads(1)
 
-    base = DQNConfig(
-        max_frames=args.frames,
-        eval_every=10**9,
-        target_return=None,
-        test_episodes=0,
-        log_dir=None,
-        progress=False,
-    )
+    base = timed(DQNConfig(), args.frames)
     with tempfile.TemporaryDirectory() as tmp:
         if args.task == "peg":
             contenders = peg_contenders(args)
