@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
@@ -120,6 +120,10 @@ def compile_loss(loss: DQNLoss):
 class DQN(Agent):
     """DQN or DQN-DMM: its pieces, built in order, and :meth:`learn`, one training step.
 
+    A variant changes a piece through its hook: :meth:`make_env` (the training env) and :meth:`make_policy`
+    (what acts on top of the Q-network: the greedy policy and the exploration module), as
+    :class:`~dmm_rl.safety.SafeDQN` does.
+
     Args:
         config: the run's settings.
         base_env: a fresh, seeded, untransformed env with an ``"observation"`` key and a one-hot action.
@@ -129,17 +133,17 @@ class DQN(Agent):
         self.config = c = config
         self.base_env = base_env
         self.memory = make_memory(c.dmm, base_env) if c.dmm is not None else None
-        self.env = make_training_env(base_env, c, self.memory, c.gamma)
-        self.actor = make_actor(self.env, c.hidden)
-        self.explore = make_exploration(c, self.env.action_spec, self.memory)
-        # the failure-aware exploration draws the initial random frames itself
-        initial_random = 0 if isinstance(self.explore, FailureAwareEGreedy) else random_frames(c)
+        self.env = self.make_env()
+        self.q_actor = make_actor(self.env, c.hidden)
+        self.actor, self.explore = self.make_policy(self.q_actor)
+        # an exploration module with its own all-random start (failure-aware, safe) draws those frames itself
+        draws_random_frames = hasattr(self.explore, "random_frames_left")
         self.collector = Collector(
             self.env,
             TensorDictSequential(self.actor, self.explore),
             frames_per_batch=c.frames_per_batch,
             total_frames=c.frame_budget,
-            init_random_frames=initial_random,
+            init_random_frames=0 if draws_random_frames else random_frames(c),
             auto_register_policy_transforms=False,
             track_traj_ids=False,
         )
@@ -149,13 +153,23 @@ class DQN(Agent):
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.buffer_size), batch_size=block_size)
         add_buffer_transforms(self.buffer, c, self.memory, c.gamma)
         self.loss = DQNLoss(
-            self.actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
+            self.q_actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
         )
         self.loss.make_value_estimator(gamma=c.gamma)
         # torchrl >= 0.15: HardUpdate copies every `value_network_update_interval` step() calls
         self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=c.fused_adam or None)
         self.compute_loss = compile_loss(self.loss) if c.compile else self.loss
+
+    def make_env(self) -> EnvBase:
+        """The training env over ``base_env``: the env return tracked and, for DQN-DMM, the recorder (and
+        the penalty when it is computed at collection time)."""
+        return make_training_env(self.base_env, self.config, self.memory, self.config.gamma)
+
+    def make_policy(self, q_actor: FirstMaxQValueActor) -> tuple[TensorDictModuleBase, EGreedyModule]:
+        """The greedy policy (what the Trainer evaluates; here the Q-network's argmax itself) and the
+        exploration module the collector runs after it."""
+        return q_actor, make_exploration(self.config, self.env.action_spec, self.memory)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Stores a collected batch and, once ``frames >= learning_starts``, trains one block of

@@ -30,15 +30,14 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, OneHot, TensorDictReplayBuffer
+from torchrl.data import OneHot
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from dmm_rl import dqn, run, validation
-from dmm_rl.dqn import DQN, DQNConfig, make_actor, random_frames
+from dmm_rl import run, validation
+from dmm_rl.dqn import DQN, DQNConfig, random_frames
 from dmm_rl.failure_log import load_failures
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.run import EnvFactory
@@ -206,24 +205,37 @@ def pretrain(net: torch.nn.Module, log: str, action_dim: int, steps: int, lr: fl
 class SafeDQN(DQN):
     """DQN whose greedy and exploratory actions stay among those a learned safety critic allows.
 
-    The same TorchRL pieces as :class:`~dmm_rl.dqn.DQN` (``QValueActor`` over an ``MLP``, ``Collector``,
-    ``TensorDictReplayBuffer``, ``DQNLoss``, ``HardUpdate``, ``Adam``), a training env whose
-    ``FailureRecorder(None)`` marks the run's failures in the data, and the critic: a second ``QValueActor``
-    over an ``MLP`` holding ``-Q_risk``, its own ``DQNLoss`` (discount ``gamma_risk``), ``HardUpdate`` and
-    ``Adam``, trained on the same samples' failure marks. ``actor`` (what the Trainer evaluates) is the
-    Q-network followed by the :class:`RiskFilter`.
+    :class:`~dmm_rl.dqn.DQN`'s pieces, two of them changed through its hooks: the training env, whose
+    ``FailureRecorder(None)`` marks the run's failures in the data (:meth:`make_env`), and the policy,
+    the filtered greedy action and safe exploration (:meth:`make_policy`); and the critic: a second
+    ``QValueActor`` over an ``MLP`` holding ``-Q_risk``, its own ``DQNLoss`` (discount ``gamma_risk``),
+    ``HardUpdate`` and ``Adam``, trained on the same samples' failure marks. ``actor`` (what the Trainer
+    evaluates) is the Q-network followed by the :class:`RiskFilter`.
     """
 
     def __init__(self, config: SafeDQNConfig, base_env: EnvBase) -> None:
-        self.config = c = config
-        s = c.safety
-        self.base_env = base_env
-        self.memory = None
-        recorder = FailureRecorder(None, c.failure, flag_key=FLAG_KEY)
-        self.env = TransformedEnv(
-            base_env, Compose(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]), recorder)
+        super().__init__(config, base_env)
+        c, s = self.config, self.config.safety
+        # the critic: DQNLoss on -Q_risk, so that its max over the next actions is the least risk
+        self.risk_actor = FirstMaxQValueActor(
+            self.risk_net, in_keys=["observation"], spec=self.env.action_spec
         )
-        self.q_actor = make_actor(self.env, c.hidden)
+        self.risk_loss = DQNLoss(self.risk_actor, loss_function=c.loss_function, delay_value=True)
+        self.risk_loss.make_value_estimator(gamma=s.gamma_risk)
+        self.risk_updater = HardUpdate(self.risk_loss, value_network_update_interval=s.target_update_every)
+        self.risk_optim = torch.optim.Adam(self.risk_loss.parameters(), lr=s.lr)
+
+    def make_env(self) -> EnvBase:
+        """The env return tracked, and the run's failures marked in the data (no memory)."""
+        recorder = FailureRecorder(None, self.config.failure, flag_key=FLAG_KEY)
+        return TransformedEnv(
+            self.base_env, Compose(RewardSum(in_keys=["reward"], out_keys=["episode_reward"]), recorder)
+        )
+
+    def make_policy(self, q_actor: FirstMaxQValueActor) -> tuple[TensorDictModuleBase, EGreedyModule]:
+        """The Q-network's argmax filtered by the critic (fitted first to ``initial_log`` if set), and
+        exploration among the actions the filter allows."""
+        c, s = self.config, self.config.safety
         action_dim = self.env.action_spec.shape[-1]
         self.risk_net = MLP(out_features=action_dim, num_cells=list(s.hidden), activation_class=torch.nn.ReLU)
         self.pretrained_states = (
@@ -231,41 +243,11 @@ class SafeDQN(DQN):
             if s.initial_log is not None
             else 0
         )
-        self.risk_actor = FirstMaxQValueActor(
-            self.risk_net, in_keys=["observation"], spec=self.env.action_spec
-        )
         self.filter = RiskFilter(self.risk_net, s.eps)
-        self.actor = TensorDictSequential(self.q_actor, self.filter)
-        self.explore = SafeEGreedy(
-            self.env.action_spec,
-            c.eps_init,
-            c.eps_end,
-            c.eps_decay_frames,
-            random_frames=random_frames(c),
+        explore = SafeEGreedy(
+            self.env.action_spec, c.eps_init, c.eps_end, c.eps_decay_frames, random_frames=random_frames(c)
         )
-        self.collector = Collector(
-            self.env,
-            TensorDictSequential(self.q_actor, self.filter, self.explore),
-            frames_per_batch=c.frames_per_batch,
-            total_frames=c.frame_budget,
-            init_random_frames=0,  # SafeEGreedy draws them, among the allowed actions
-            auto_register_policy_transforms=False,
-            track_traj_ids=False,
-        )
-        block_size = c.batch_size * c.updates_per_batch
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.buffer_size), batch_size=block_size)
-        self.loss = DQNLoss(
-            self.q_actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
-        )
-        self.loss.make_value_estimator(gamma=c.gamma)
-        self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=c.fused_adam or None)
-        self.compute_loss = dqn.compile_loss(self.loss) if c.compile else self.loss
-        # the critic: DQNLoss on -Q_risk, so that its max over the next actions is the least risk
-        self.risk_loss = DQNLoss(self.risk_actor, loss_function=c.loss_function, delay_value=True)
-        self.risk_loss.make_value_estimator(gamma=s.gamma_risk)
-        self.risk_updater = HardUpdate(self.risk_loss, value_network_update_interval=s.target_update_every)
-        self.risk_optim = torch.optim.Adam(self.risk_loss.parameters(), lr=s.lr)
+        return TensorDictSequential(q_actor, self.filter), explore
 
     @staticmethod
     def risk_batch(batch: TensorDictBase) -> TensorDict:
