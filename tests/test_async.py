@@ -9,6 +9,7 @@ import functools
 
 import pytest
 import torch
+from test_pipelines import PENDULUM_DMM, TINY_SAC  # the same tiny SAC run, here asynchronous
 from torchrl.envs import GymEnv
 
 from dmm_rl import FailureMemory
@@ -16,7 +17,6 @@ from dmm_rl.async_collection import AsyncCollection, CollectionError, new_failur
 from dmm_rl.dqn import DQN, DMMConfig, DQNConfig, train
 from dmm_rl.experiments.recipe import base_config, task_parser
 from dmm_rl.run import gym_env
-from dmm_rl.sac import SACConfig
 from dmm_rl.sac import train as train_sac
 
 SMALL = DQNConfig(
@@ -107,22 +107,7 @@ def test_recipes_take_async():
 def test_sac_dmm_collects_asynchronously():
     """Continuous actions: SAC-DMM on InvertedPendulum-v5, its falls recorded in the worker, learned in the
     main process."""
-    config = SACConfig(
-        max_frames=300,
-        learning_starts=100,
-        frames_per_batch=50,
-        updates_per_batch=4,
-        batch_size=32,
-        hidden=(32, 32),
-        eval_every=150,
-        eval_episodes=1,
-        test_episodes=1,
-        target_return=None,
-        log_dir=None,
-        progress=False,
-        async_collection=True,
-        dmm=DMMConfig(sigma=0.3, lam=0.5, state_scale=(1.0, 0.2, 1.0, 2.0)),
-    )
+    config = dataclasses.replace(TINY_SAC, async_collection=True, dmm=PENDULUM_DMM)
     result = train_sac(config)
     assert result.frames == 300 and result.losses and result.failures > 0
     assert len(result.memory) == result.failures
