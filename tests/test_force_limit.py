@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import functools
+import argparse
 import math
 
 import gymnasium
@@ -194,67 +194,29 @@ def test_machine_log_round_trip_in_sensor_units(tmp_path) -> None:
     # the commands: export, then import the CSV into a memory the run can start from
     saved, out = tmp_path / "memory.pt", tmp_path / "imported.pt"
     memory.save(saved)
-    args = ["--state-cols", "force_N", "hole", "angle_deg"]
-    assert (
-        cli.main(
-            [
-                "export-failures",
-                str(saved),
-                "--out",
-                str(log),
-                *args,
-                "--action-col",
-                "action",
-                "--multiply-by",
-                "15",
-                "2",
-                "44",
-            ]
-        )
-        == 0
-    )
-    assert (
-        cli.main(
-            [
-                "import-failures",
-                str(log),
-                "--out",
-                str(out),
-                *args,
-                "--action-cols",
-                "action",
-                "--discrete-actions",
-                "6",
-                "--divide-by",
-                "15",
-                "2",
-                "44",
-                "--aggregate",
-                "max",
-            ]
-        )
-        == 0
-    )
+    columns = ["--state-cols", "force_N", "hole", "angle_deg"]
+    export = ["export-failures", saved, "--out", log, *columns, "--action-col", "action"]
+    columns += ["--action-cols", "action", "--discrete-actions", 6]
+    assert command(*export, "--multiply-by", 15, 2, 44) == 0
+    imports = [
+        "import-failures",
+        log,
+        "--out",
+        out,
+        *columns,
+        "--action-cols",
+        "action",
+        "--discrete-actions",
+        6,
+    ]
+    assert command(*imports, "--divide-by", 15, 2, 44, "--aggregate", "max") == 0
     assert torch.allclose(FailureMemory.load(out).states[:2], states)
-    assert (
-        cli.main(
-            [
-                "import-failures",
-                str(log),
-                "--out",
-                str(out),
-                *args,
-                "--action-cols",
-                "action",
-                "--discrete-actions",
-                "6",
-                "--divide-by",
-                "15",
-                "2",
-            ]
-        )
-        == 1
-    )
+    assert command(*imports, "--divide-by", 15, 2) == 1  # two divisors for three columns
+
+
+def command(*args) -> int:
+    """``dmm-rl`` with these arguments."""
+    return cli.main([str(a) for a in args])
 
 
 def test_the_shipped_machine_log_is_the_shipped_memory() -> None:
@@ -283,13 +245,8 @@ def test_the_force_limit_command_checks_its_options(tmp_path) -> None:
         recipe.main(["--agent", "dmm-warm", "--out", str(tmp_path)])  # the log is of the force-limit task
     with pytest.raises(SystemExit):
         recipe.main(["--safety-stop", "--out", str(tmp_path)])
-    options, failure = recipe.task_options(
-        functools.reduce(
-            lambda ns, kv: setattr(ns, *kv) or ns,
-            {"force_limit": 10.0, "guarded_push": True, "safety_stop": False}.items(),
-            type("Args", (), {})(),
-        )
-    )
+    args = argparse.Namespace(force_limit=10.0, guarded_push=True, safety_stop=False)
+    options, failure = recipe.task_options(args)
     assert options == {"guarded_push": True, "force_limit": 10.0, "safety_stop": False}
     assert failure == force_above(10.0) and failure.__name__ == "force_above(10)"
     assert np.isclose(recipe.FORCE_LIMIT, 10.0)
