@@ -1,0 +1,123 @@
+"""New runs against the curated runs of an ``evidence.md``, seed for seed: does a change (asynchronous
+collection, another lam) cost or buy anything?
+
+    # asynchronous vs sequential, each agent against its own sequential runs
+    python recipes/versus_table.py results/async/cartpole_s0-4/results.json \
+        results/async/cartpole_s5-9/results.json --table recipes/results/cartpole/evidence.md \
+        --out recipes/results/cartpole/async --name async
+    # dmm at lam 0.9 against dmm (lam 0.5) and dqn
+    python recipes/versus_table.py results/lam09/results.json --table recipes/results/cartpole/evidence.md \
+        --against dmm dqn --out recipes/results/cartpole/lam --name "lam 0.9"
+
+The new runs are saved comparisons (``results.json`` of ``dmm-rl compare`` or a recipe); the curated ones are
+the per-run table of an ``evidence.md`` (the runs the README reports; the table gives AUC to one decimal).
+Each new agent is compared with each ``--against`` agent of the table (default: the agent of the same name)
+on the new runs' seeds. Per measure (steps to solve, AUC, training failures): the IQM with its 95% CI on each
+side, and P(a new run beats a table run) with its CI. The verdict names every measure where the new runs
+are worse with that CI excluding 0.5 (issue 15's rule for making a mode the default: none). Prints the table
+and the verdict; writes ``<out>/versus_table.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dmm_rl import atomic, experiments, stats
+from dmm_rl.evidence import LOWER_IS_BETTER, Protocol, run_measures
+from dmm_rl.report import format_table, merge_results
+
+MEASURES = ("steps_to_solve", "auc", "failures")
+
+
+def table_runs(evidence: Path) -> list[dict]:
+    """The per-run rows (agent, seed, measures) of an ``evidence.md``'s run table."""
+    lines = evidence.read_text().splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("| agent | seed |")), None)
+    if start is None:
+        raise ValueError(f"{evidence}: no per-run table (a header '| agent | seed | ...')")
+    header = [h.strip() for h in lines[start].strip("|").split("|")]
+    rows = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        cells = dict(zip(header, (c.strip() for c in line.strip("|").split("|"))))
+        rows.append(
+            {
+                "agent": cells["agent"],
+                "seed": int(cells["seed"]),
+                "stays_solved": cells["stays_solved"] == "True",
+                **{m: float(cells[m]) for m in MEASURES},
+            }
+        )
+    return rows
+
+
+def interval(values: list[float]) -> str:
+    est = stats.interval_estimate(values, "iqm")
+    digits = 0 if abs(est["point"]) >= 100 else 2
+    return f"{est['point']:.{digits}f} [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"
+
+
+def versus(new: list[dict], old: list[dict], name: str) -> tuple[dict, list[str]]:
+    """One row: the two sides' IQMs and P(new better) per measure; and the measures where new is worse."""
+    solved = [str(sum(m["stays_solved"] for m in runs)) for runs in (old, new)]
+    row = {f"stays solved (table / {name})": " / ".join(solved)}
+    worse = []
+    for measure in MEASURES:
+        p = stats.probability_of_improvement(
+            [m[measure] for m in new],
+            [m[measure] for m in old],
+            higher_is_better=not LOWER_IS_BETTER.get(measure, False),
+        )
+        row[f"{measure} table"] = interval([m[measure] for m in old])
+        row[f"{measure} {name}"] = interval([m[measure] for m in new])
+        row[f"P({name} better): {measure}"] = f"{p['point']:.2f} [{p['low']:.2f}, {p['high']:.2f}]"
+        if p["high"] < 0.5:
+            worse.append(measure)
+    return row, worse
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("results", nargs="+", help="the new runs' results.json files")
+    parser.add_argument("--table", required=True, help="the evidence.md holding the curated runs")
+    parser.add_argument("--against", nargs="+", help="the table's agents to compare with (default: the same)")
+    parser.add_argument("--name", default="new", help="what the new runs are called in the table")
+    parser.add_argument("--task", default="cartpole", choices=experiments.names())
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+
+    runs, _, protocol = merge_results(args.results)
+    protocol = protocol or Protocol(experiments.load(args.task).target, max(r.frames for r in runs))
+    measured = [run_measures(r, protocol) for r in runs]
+    curated = table_runs(Path(args.table))
+    rows, worse = [], []
+    for agent in dict.fromkeys(m["agent"] for m in measured):
+        new = [m for m in measured if m["agent"] == agent]
+        seeds = sorted({m["seed"] for m in new})
+        for against in args.against or [agent]:
+            old = [m for m in curated if m["agent"] == against and m["seed"] in seeds]
+            if len(old) != len(new):
+                parser.error(f"{args.table}: no run of {against} for every seed {seeds}")
+            row, bad = versus(new, old, args.name)
+            rows.append({"agent": agent, "against": against, "seeds": len(seeds), **row})
+            worse += [f"{agent} vs {against}: {measure}" for measure in bad]
+    verdict = (
+        f"{args.name} is worse on: " + ", ".join(worse) + " (the CI of P(better) excludes 0.5)"
+        if worse
+        else f"{args.name} is worse on no measure with the CI of P(better) excluding 0.5"
+    )
+    table = format_table(rows)
+    print(table + "\n\n" + verdict)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(out / "versus_table.md", f"{table}\n\n{verdict}\n")
+    atomic.write_json(out / "versus_table.json", {"rows": rows, "verdict": verdict, "worse": worse})
+    print("wrote", out / "versus_table.md", out / "versus_table.json")
+
+
+if __name__ == "__main__":
+    main()
