@@ -8,14 +8,19 @@ collection, another lam) cost or buy anything?
     # dmm at lam 0.9 against dmm (lam 0.5) and dqn
     python recipes/versus_table.py results/lam09/results.json --table recipes/results/cartpole/evidence.md \
         --against dmm dqn --out recipes/results/cartpole/lam --name "lam 0.9"
+    # named pairs, from two tables
+    python recipes/versus_table.py results/async/cartpole_s0-4/results.json \
+        --table recipes/results/cartpole/evidence.md recipes/results/cartpole/lam/evidence.md \
+        --pair dqn dqn --pair dmm "dmm[sigma=0.3,lam=0.9]" --out recipes/results/cartpole/async --name async
 
 The new runs are saved comparisons (``results.json`` of ``dmm-rl compare`` or a recipe); the curated ones are
 the per-run table of an ``evidence.md`` (the runs the README reports; the table gives AUC to one decimal).
-Each new agent is compared with each ``--against`` agent of the table (default: the agent of the same name)
-on the new runs' seeds. Per measure (steps to solve, AUC, training failures): the IQM with its 95% CI on each
-side, and P(a new run beats a table run) with its CI. The verdict names every measure where the new runs
-are worse with that CI excluding 0.5 (issue 15's rule for making a mode the default: none). Prints the table
-and the verdict; writes ``<out>/versus_table.md`` and ``.json``.
+Each new agent is compared with each ``--against`` agent of the tables (default: the agent of the same
+name), or each ``--pair NEW CURATED`` alone, on the new runs' seeds. Per measure (steps to solve, AUC,
+training failures): the IQM with its 95% CI on each side, and P(a new run beats a curated one) with its CI.
+The verdict names every measure where the new runs are worse with that CI excluding 0.5 (issue 15's rule for
+making a mode the default: none). Prints the table and the verdict; writes ``<out>/versus_table.md`` and
+``.json``.
 """
 
 from __future__ import annotations
@@ -83,8 +88,15 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("results", nargs="+", help="the new runs' results.json files")
-    parser.add_argument("--table", required=True, help="the evidence.md holding the curated runs")
+    parser.add_argument("--table", nargs="+", required=True, help="the evidence.md files of the curated runs")
     parser.add_argument("--against", nargs="+", help="the table's agents to compare with (default: the same)")
+    parser.add_argument(
+        "--pair",
+        nargs=2,
+        action="append",
+        metavar=("NEW", "CURATED"),
+        help="compare the new agent NEW with the curated agent CURATED only (repeatable)",
+    )
     parser.add_argument("--name", default="new", help="what the new runs are called in the table")
     parser.add_argument("--task", default="cartpole", choices=experiments.names())
     parser.add_argument("--out", required=True)
@@ -93,18 +105,23 @@ def main(argv: list[str] | None = None) -> None:
     runs, _, protocol = merge_results(args.results)
     protocol = protocol or Protocol(experiments.load(args.task).target, max(r.frames for r in runs))
     measured = [run_measures(r, protocol) for r in runs]
-    curated = table_runs(Path(args.table))
+    curated = [row for table in args.table for row in table_runs(Path(table))]
+    new_agents = dict.fromkeys(m["agent"] for m in measured)
+    pairs = (
+        [tuple(p) for p in args.pair]
+        if args.pair
+        else [(a, b) for a in new_agents for b in args.against or [a]]
+    )
     rows, worse = [], []
-    for agent in dict.fromkeys(m["agent"] for m in measured):
+    for agent, against in pairs:
         new = [m for m in measured if m["agent"] == agent]
         seeds = sorted({m["seed"] for m in new})
-        for against in args.against or [agent]:
-            old = [m for m in curated if m["agent"] == against and m["seed"] in seeds]
-            if len(old) != len(new):
-                parser.error(f"{args.table}: no run of {against} for every seed {seeds}")
-            row, bad = versus(new, old, args.name)
-            rows.append({"agent": agent, "against": against, "seeds": len(seeds), **row})
-            worse += [f"{agent} vs {against}: {measure}" for measure in bad]
+        old = [m for m in curated if m["agent"] == against and m["seed"] in seeds]
+        if not new or len(old) != len(new):
+            parser.error(f"no new runs of {agent}, or no curated run of {against} for every seed {seeds}")
+        row, bad = versus(new, old, args.name)
+        rows.append({"agent": agent, "against": against, "seeds": len(seeds), **row})
+        worse += [f"{agent} vs {against}: {measure}" for measure in bad]
     verdict = (
         f"{args.name} is worse on: " + ", ".join(worse) + " (the CI of P(better) excludes 0.5)"
         if worse
