@@ -90,7 +90,7 @@ def evidence_rows(results: Sequence[TrainResult], protocol: Protocol) -> list[di
         }
         for name in MEASURES:
             values = [m[name] for m in runs if np.isfinite(m[name])]
-            row[f"{name}_iqm"] = _interval(values, "iqm") if values else None
+            row[f"{name}_iqm"] = interval(values, "iqm") if values else None
         if base is not None and agent != protocol.baseline:
             for name in ("steps_to_solve", "auc", "failures"):
                 p = stats.probability_of_improvement(
@@ -103,7 +103,8 @@ def evidence_rows(results: Sequence[TrainResult], protocol: Protocol) -> list[di
     return rows
 
 
-def _interval(values: Sequence[float], statistic: str) -> str:
+def interval(values: Sequence[float], statistic: str = "iqm") -> str:
+    """``"point [low, high]"``: the statistic over seeds with its 95% bootstrap CI, as the tables print it."""
     est = stats.interval_estimate(values, statistic)
     digits = 0 if max(abs(est["point"]), abs(est["high"])) >= 100 else 2
     return f"{est['point']:.{digits}f} [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"

@@ -29,7 +29,7 @@ import argparse
 from pathlib import Path
 
 from dmm_rl import atomic, experiments, stats
-from dmm_rl.evidence import LOWER_IS_BETTER, Protocol, run_measures
+from dmm_rl.evidence import LOWER_IS_BETTER, Protocol, interval, run_measures
 from dmm_rl.report import format_table, merge_results
 
 MEASURES = ("steps_to_solve", "auc", "failures")
@@ -56,12 +56,6 @@ def table_runs(evidence: Path) -> list[dict]:
             }
         )
     return rows
-
-
-def interval(values: list[float]) -> str:
-    est = stats.interval_estimate(values, "iqm")
-    digits = 0 if abs(est["point"]) >= 100 else 2
-    return f"{est['point']:.{digits}f} [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"
 
 
 def versus(new: list[dict], old: list[dict], name: str) -> tuple[dict, list[str]]:

@@ -19,12 +19,8 @@ import argparse
 from pathlib import Path
 
 from dmm_rl import atomic, stats
+from dmm_rl.evidence import interval
 from dmm_rl.report import format_table, merge_results
-
-
-def estimate(values: list[float], digits: int = 0) -> str:
-    est = stats.interval_estimate(values, "iqm")
-    return f"{est['point']:.{digits}f} [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -49,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
             "agent": agent,
             "runs": len(mine),
             "solved": f"{sum(r.frames_to_solve is not None for r in mine)}/{len(mine)}",
-            "seconds to solve (IQM)": estimate(seconds[agent]),
+            "seconds to solve (IQM)": interval(seconds[agent]),
             "mean s": f"{sum(seconds[agent]) / len(mine):.0f}",
             "per seed": " ".join(f"{r.seed}:{r.wall_time_s:.0f}" for r in mine),
             "env steps/s": f"{sum(r.frames for r in mine) / sum(seconds[agent]):.0f}",
