@@ -33,10 +33,10 @@ import torchrl
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, GymEnv
 
-import envs  # noqa: F401  (registers the gymnasium ids)
+import dmm_rl  # noqa: F401  (registers the gymnasium ids)
 from dmm_rl import atomic
-from envs.peg_insertion import PegInsertionEnv
-from envs.shower import ShowerEnv
+from dmm_rl.envs.peg_insertion import PegInsertionEnv
+from dmm_rl.envs.shower import ShowerEnv
 
 MODES = ("_step", "step", "step_and_maybe_reset", "rollout")
 

@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from dmm_rl import atomic  # noqa: E402
-from envs.peg_insertion import PegInsertionGymEnv  # noqa: E402
+from dmm_rl.envs.peg_insertion import PegInsertionGymEnv  # noqa: E402
 
 
 def main() -> None:

@@ -16,9 +16,7 @@ from torchrl.envs import TransformedEnv
 
 from dmm_rl import DMMReward, FailureMemory, FailureRecorder, cli
 from dmm_rl.dqn import evaluate
-from dmm_rl.experiments import peg_insertion as recipe
-from dmm_rl.failure_log import load_failures, write_csv
-from envs.peg_insertion import (
+from dmm_rl.envs.peg_insertion import (
     ACTION_NAMES,
     GUARDED_ACTION_NAMES,
     PegInsertionEnv,
@@ -27,6 +25,10 @@ from envs.peg_insertion import (
     force_above,
     load,
 )
+from dmm_rl.experiments import peg_insertion as recipe
+from dmm_rl.failure_log import load_failures, write_csv
+
+pytestmark = pytest.mark.slow  # MuJoCo
 
 PUSH = len(ACTION_NAMES)  # the guarded push's index
 

@@ -13,14 +13,16 @@ import pytest
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-import envs  # noqa: F401  (registers the gymnasium ids)
+import dmm_rl  # noqa: F401  (registers the gymnasium ids)
 from dmm_rl.dqn import DMMConfig, DQNConfig, TrainResult, train
-from envs.peg_insertion import (
+from dmm_rl.envs.peg_insertion import (
     ACTION_NAMES,
     PegInsertionEnv,
     PhysicsDivergenceWarning,
     blocked_attempt,
 )
+
+pytestmark = pytest.mark.slow  # MuJoCo
 
 SQUARE, CIRCLE = 0, 1
 

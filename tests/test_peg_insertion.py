@@ -11,8 +11,8 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from torchrl.envs.utils import check_env_specs
 
-import envs  # noqa: F401  (registers the gymnasium ids)
-from envs.peg_insertion import (
+import dmm_rl  # noqa: F401  (registers the gymnasium ids)
+from dmm_rl.envs.peg_insertion import (
     ACTION_NAMES,
     BLOCKED_FORCE,
     PegInsertionEnv,
@@ -21,6 +21,8 @@ from envs.peg_insertion import (
     load,
     one_hot_to_index,
 )
+
+pytestmark = pytest.mark.slow  # MuJoCo
 
 SQUARE, CIRCLE, TRIANGLE = 0, 1, 2
 
@@ -43,7 +45,7 @@ def one_hot(index: int) -> torch.Tensor:
 
 
 def test_xml_is_package_data():
-    assert importlib.resources.files("envs.peg_insertion").joinpath("peg_insertion.xml").is_file()
+    assert importlib.resources.files("dmm_rl.envs.peg_insertion").joinpath("peg_insertion.xml").is_file()
 
 
 def test_holes_are_real_cavities():
@@ -231,7 +233,6 @@ def test_blocked_attempt_predicate():
 
 def test_failure_recorder_records_blocked_attempts():
     """The core's FailureRecorder with this predicate stores exactly the blocked pushes."""
-    dmm_rl = pytest.importorskip("dmm_rl")
     from torchrl.envs import TransformedEnv
 
     memory = dmm_rl.FailureMemory(state_dim=3, action_dim=5)

@@ -14,8 +14,10 @@ from torchrl.data import OneHot
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from dmm_rl import FailureMemory, safety
+from dmm_rl.envs.peg_insertion import PegInsertionEnv, force_above
 from dmm_rl.experiments import peg_insertion as recipe
-from envs.peg_insertion import PegInsertionEnv, force_above
+
+pytestmark = pytest.mark.slow  # MuJoCo training runs
 
 
 class FixedRisk(torch.nn.Module):

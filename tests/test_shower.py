@@ -9,9 +9,9 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs  # noqa: F401  (registers "dmm_rl/Shower-v0")
-import envs.shower as shower_module
-from envs.shower import (
+import dmm_rl  # noqa: F401  (registers the gymnasium ids)
+import dmm_rl.envs.shower as shower_module
+from dmm_rl.envs.shower import (
     ShowerEnv,
     ShowerGymEnv,
     ShowerParams,

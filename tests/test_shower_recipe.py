@@ -15,7 +15,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from dmm_rl.dqn import evaluate
-from envs.shower import ShowerParams
+from dmm_rl.envs.shower import ShowerParams
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +79,7 @@ def test_eval_env_scores_every_start_and_the_optimal_policy_hits_the_target(reci
     assert sum(returns) / len(returns) >= recipe.TARGET
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "flags", [[], ["--no-stop", "--raw-obs", "--agent", "dmm"]], ids=["default", "no-stop-raw-obs"]
 )

@@ -31,10 +31,10 @@ from tensordict import TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
 from dmm_rl.dqn import DMMConfig, DQNConfig
+from dmm_rl.envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
 from dmm_rl.experiments import Task, register
-from dmm_rl.experiments.recipe import base_config, compare, task_parser
+from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
 from dmm_rl.runner import Agent
-from envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
 
 PARAMS = ShowerParams()  # the env's defaults: 60 actions, band 37..39, no noise, no termination
 STARTS = [PARAMS.start_temperature + d for d in range(-PARAMS.start_offset, PARAMS.start_offset + 1)]
@@ -118,9 +118,9 @@ AGENTS["dmm-explore"] = dataclasses.replace(AGENTS["dmm"], lam=0.0, explore_beta
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = task_parser(__doc__, AGENTS, frames=15_000, out="results/shower")
+    parser = task_parser(__doc__, AGENTS, frames=15_000, out="results/shower", task="shower")
     parser.add_argument("--raw-obs", action="store_true", help="feed the temperature in degrees")
-    args = parser.parse_args(argv)
+    args = parse_options(parser, argv)
     loc, scale = (0.0, 1.0) if args.raw_obs else (PARAMS.start_temperature, float(PARAMS.start_offset))
     # DMM's distances in degrees whatever the observation: its state_scale undoes the observation's scale
     agents = {

@@ -17,10 +17,11 @@ class PegInsertionGymEnv(gymnasium.Env):
 
     `terminated` means the peg went in (info "success"), the physics diverged (info "diverged": a failure,
     with reward -step_cost and the last valid observation; see
-    :class:`envs.peg_insertion.PhysicsDivergenceWarning`), or, with safety_stop, a push exceeded force_limit;
+    :class:`dmm_rl.envs.peg_insertion.PhysicsDivergenceWarning`), or, with safety_stop, a push exceeded
+    force_limit;
     `truncated` means the task's step budget (max_steps) ran out, so no TimeLimit wrapper is needed. info
     carries "success", "diverged", "violation" (a push above force_limit without inserting), "force",
-    "depth" (m) and "steps". Keyword arguments go to :func:`envs.peg_insertion.load`.
+    "depth" (m) and "steps". Keyword arguments go to :func:`dmm_rl.envs.peg_insertion.load`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}

@@ -36,12 +36,12 @@ class PegInsertionEnv(EnvBase):
     budget spent) [1]. The action is one-hot of 5 (ACTION_NAMES), or of 6 with ``guarded_push=True``
     (GUARDED_ACTION_NAMES: rotations and moves without a push, and the push as its own action).
 
-    A step whose physics diverges (see :class:`envs.peg_insertion.PhysicsDivergenceWarning`) comes out with
-    diverged=True, terminated=True (an end of the episode, not bootstrapped), reward -step_cost and the last
-    valid observation; :func:`blocked_attempt` counts it as a failure. An insertion is terminated and not
+    A step whose physics diverges (see :class:`dmm_rl.envs.peg_insertion.PhysicsDivergenceWarning`) comes out
+    with diverged=True, terminated=True (an end of the episode, not bootstrapped), reward -step_cost and the
+    last valid observation; :func:`blocked_attempt` counts it as a failure. An insertion is terminated and not
     diverged.
 
-    Keyword arguments go to :func:`envs.peg_insertion.load` (max_steps, start_angle_range_deg,
+    Keyword arguments go to :func:`dmm_rl.envs.peg_insertion.load` (max_steps, start_angle_range_deg,
     hole_yaw_range_deg, extended_observation, success_depth, success_reward, step_cost, guarded_push,
     force_limit, safety_stop, clearance, chamfer). A push above ``force_limit`` is not priced in the reward:
     :func:`force_above` marks it as a failure.
