@@ -1,39 +1,39 @@
 """Behaviour is pinned: a CartPole run of ``dqn`` and of the bounded ``dmm`` (seed 0, 6,000 frames, no stop)
-gives, bit for bit, the evaluation returns, training episodes, test returns and losses recorded at commit
-63c8c11, before the architecture was redesigned (``tests/fixtures/pinned_cartpole_63c8c11.json``)."""
+gives, bit for bit, the evaluation returns, training episodes, test returns and losses of the fixture
+``tests/fixtures/pinned_cartpole.json``.
+
+Why it holds on any x86-64 machine: the runs go through ``tests/pinned_cartpole.py`` in a fresh interpreter
+with :data:`PORTABLE_FLOATS` set, so MKL and torch take one code path whatever the CPU (an AVX2 and an
+AVX-512 machine otherwise round differently: the natively run records differ in the first evaluation). The
+fixture was written so (``MKL_CBWR=COMPATIBLE ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=SSE41 python
+tests/pinned_cartpole.py dqn dmm --write``) at commit b0dfb64, whose behaviour is 63c8c11's (the pin before
+the architecture's redesign) but for the tie rule of a00eb25: under these floats the dqn run meets one exact
+tie of Q-values in its last blocks, which 63c8c11 stored as a two-hot action and which is now the first
+maximum (``dmm_rl.greedy``); natively the two commits give the same bits on this machine.
+"""
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+from pinned_cartpole import FIXTURE, PORTABLE_FLOATS
 
-from dmm_rl.dqn import DMMConfig, DQNConfig, train
-
-PINNED = json.loads((Path(__file__).parent / "fixtures" / "pinned_cartpole_63c8c11.json").read_text())
-AGENTS = {
-    "dqn": None,
-    "dmm": DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0)),
-}
+PINNED = json.loads(FIXTURE.read_text())
 
 
-@pytest.mark.parametrize("agent", sorted(AGENTS))
+@pytest.mark.slow  # two 6,000-frame training runs
+@pytest.mark.parametrize("agent", sorted(PINNED))
 def test_run_is_bit_for_bit_the_recorded_one(agent):
-    config = DQNConfig(
-        env_id="CartPole-v1",
-        seed=0,
-        max_frames=6000,
-        target_return=None,
-        log_dir=None,
-        progress=False,
-        name=agent,
-        dmm=AGENTS[agent],
+    script = Path(__file__).with_name("pinned_cartpole.py")
+    env = {**os.environ, **PORTABLE_FLOATS, "TORCHRL_LOGGING_LEVEL": "WARNING"}
+    done = subprocess.run(
+        [sys.executable, str(script), agent], capture_output=True, text=True, env=env, timeout=900
     )
-    result = train(config)
+    assert done.returncode == 0, done.stderr[-3000:]
+    got = json.loads(done.stdout.strip().splitlines()[-1])[agent]
     want = PINNED[agent]
-    assert result.frames == want["frames"]
-    assert [list(p) for p in result.eval_history] == want["eval_history"]
-    assert [list(p) for p in result.train_episodes] == want["train_episodes"]
-    assert result.test_returns == want["test_returns"]
-    assert result.losses == want["losses"]
-    assert result.failures == want["failures"]
-    assert (None if result.memory is None else len(result.memory)) == want["memory"]
+    for key in ("frames", "eval_history", "train_episodes", "test_returns", "losses", "failures", "memory"):
+        assert got[key] == want[key], key
