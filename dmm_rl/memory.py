@@ -296,7 +296,10 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         except FileNotFoundError:
             raise
         except Exception as err:  # noqa: BLE001 - any unpickling error means a corrupt file
-            raise ValueError(f"{path}: not a readable FailureMemory file ({err}).") from err
+            first_line = next(iter(str(err).strip().splitlines()), "")  # torch's own text runs for pages
+            raise ValueError(
+                f"{path}: not a readable FailureMemory file ({type(err).__name__}: {first_line})."
+            ) from err
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             raise ValueError(f"{path}: not a FailureMemory file.")
         if payload.get("format_version") != FORMAT_VERSION:
@@ -346,9 +349,13 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
                     f"FailureMemory.load_state_dict: '{prefix}{name}' has shape {tuple(got.shape)}, this "
                     f"memory holds {tuple(want)} (capacity, dim)."
                 )
+        mine = {prefix + k: v for k, v in self._buffers.items() if v is not None}
+        if not mine.keys() & state_dict.keys():  # a partial load of a module around the memory: not its
+            return super()._load_from_state_dict(  # points (strict loads report them missing)
+                state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+            )
         if prefix + "weights" not in state_dict:  # a state_dict from before weights existed: all 1
             state_dict = {**state_dict, prefix + "weights": torch.ones_like(self.weights)}
-        mine = {prefix + k: v for k, v in self._buffers.items() if v is not None}
         same = [same_storage(mine[k], v) for k, v in state_dict.items() if k in mine]
         if same and all(same):
             return  # its own shared buffers (an EnvCreator's worker loading the learner's): nothing to copy

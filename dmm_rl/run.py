@@ -44,6 +44,7 @@ class Agent:
             "optim": self.optim.state_dict(),
             "memory": self.memory.state_dict() if self.memory is not None else None,
             **collection_state(self.collector, self.base_env),
+            "transforms": transform_state(self.env),
             **self.extra_state(),
         }
 
@@ -53,6 +54,8 @@ class Agent:
         if self.memory is not None:
             self.memory.load_state_dict(state["memory"])
         load_collection_state(self.collector, self.base_env, state)
+        if isinstance(self.env, TransformedEnv):
+            self.env.transform.load_state_dict(state["transforms"], strict=False)
         self.load_extra_state(state)
 
     def collected(self, data) -> None:
@@ -65,6 +68,14 @@ class Agent:
 
     def load_extra_state(self, state: dict) -> None:
         """Restores :meth:`extra_state`."""
+
+
+def transform_state(env: EnvBase) -> dict:
+    """The extra states of the training env's transforms (e.g. a :class:`~dmm_rl.FailureRecorder`'s history
+    of the last k steps per env); their shared memory is saved once, as the agent's ``memory``."""
+    if not isinstance(env, TransformedEnv):
+        return {}
+    return {k: v for k, v in env.transform.state_dict().items() if k.endswith("_extra_state")}
 
 
 def gym_env(env_id: str) -> EnvBase:

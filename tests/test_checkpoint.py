@@ -103,13 +103,16 @@ def warm_memory(path: Path, n: int = 5000) -> str:
     return str(path)
 
 
+@pytest.mark.slow  # training runs
 @pytest.mark.parametrize(
-    "warm, asynchronous",
-    [(False, False), (True, False), (False, True)],
-    ids=["dense", "indexed-cached", "async"],
+    "warm, asynchronous, steps_before",
+    [(False, False, 1), (True, False, 1), (False, True, 1), (False, False, 8), (False, True, 8)],
+    ids=["dense", "indexed-cached", "async", "kstep", "kstep-async"],
 )
-def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm, asynchronous):
+def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm, asynchronous, steps_before):
     base = dataclasses.replace(SHORT, async_collection=asynchronous)
+    if steps_before > 1:  # the recorder's per-env history of the last k steps must be in the checkpoint
+        base = dataclasses.replace(base, dmm=dataclasses.replace(DMM, steps_before=steps_before, decay=0.8))
     if warm:
         dmm = dataclasses.replace(DMM, capacity=10_000, initial_memory=warm_memory(tmp_path / "warm.pt"))
         base = dataclasses.replace(base, dmm=dmm)
@@ -144,7 +147,9 @@ def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm, asynchrono
     assert resumed.frames == ref.frames == 1536
     for name in ("losses", "train_episodes", "eval_history", "test_returns", "failures", "frames_to_solve"):
         assert getattr(resumed, name) == getattr(ref, name), name
-    assert resumed.losses and len(resumed.memory) - 5000 * warm == resumed.failures > 0
+    assert resumed.losses and resumed.failures > 0 and len(resumed.memory) == len(ref.memory)
+    if steps_before == 1:
+        assert len(resumed.memory) - 5000 * warm == resumed.failures
     assert resumed.memory.penalty_path == ("indexed" if warm else "dense")
     for p, q in zip(ref.actor.parameters(), resumed.actor.parameters()):
         assert torch.equal(p, q)
@@ -171,6 +176,7 @@ def _pointer_step(root: Path) -> int:
         return -1
 
 
+@pytest.mark.slow
 def test_sigkilled_saver_always_leaves_a_complete_checkpoint(tmp_path, capsys):
     """20 times: a child trains and saves a checkpoint every 32 frames (resuming the last one); once it has
     saved a new one it is SIGKILLed at a random moment. Every checkpoint on disk must then verify, the latest
@@ -398,6 +404,7 @@ def test_native_env_needs_state_methods():
 
 
 # -- recipes ------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_comparison_checkpoints_each_run_and_resumes(tmp_path):
     base = dataclasses.replace(LOOP, max_frames=96, eval_every=64, eval_episodes=1, test_episodes=2)
     agents, root = {"dqn": None, "dmm": DMM}, tmp_path / "ck"

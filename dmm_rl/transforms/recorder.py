@@ -158,6 +158,15 @@ class FailureRecorder(Transform):
             self.record(tensordict)
         return tensordict
 
+    def get_extra_state(self) -> dict:
+        """The per-env history of the last ``steps_before`` steps (``None`` before the first step): in the
+        transform's ``state_dict``, as ``VecNorm`` keeps its statistics, so that a checkpointed env resumes
+        with the steps before its next failure."""
+        return {"history": self._history}
+
+    def set_extra_state(self, state: dict) -> None:
+        self._history = state["history"]
+
     def _record_with_history(self, transition: TensorDictBase, failed: torch.Tensor) -> int:
         """Shifts this step into each sub-env's last ``steps_before`` steps; at a failure adds them all, the
         step ``j`` back with weight ``decay ** j``; a finished episode's history is dropped."""
