@@ -19,6 +19,8 @@ from dmm_rl.experiments.recipe import base_config, task_parser
 from dmm_rl.run import gym_env
 from dmm_rl.sac import train as train_sac
 
+pytestmark = pytest.mark.slow  # a collection worker process per run
+
 SMALL = DQNConfig(
     max_frames=768,
     frames_per_batch=128,

@@ -25,6 +25,7 @@ SHORT = DQNConfig(
 DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dmm", [None, DMM, dataclasses.replace(DMM, penalty_at="collect")], ids=str)
 def test_short_run_end_to_end(dmm, tmp_path):
     result = train(dataclasses.replace(SHORT, dmm=dmm, log_dir=str(tmp_path)))
@@ -41,6 +42,7 @@ def test_short_run_end_to_end(dmm, tmp_path):
         assert (scalars / f"{name}.csv").read_text().count("\n") >= 2, name
 
 
+@pytest.mark.slow
 def test_same_seed_same_run():
     a = train(dataclasses.replace(SHORT, max_frames=1024, dmm=DMM, seed=3))
     b = train(dataclasses.replace(SHORT, max_frames=1024, dmm=DMM, seed=3))
@@ -64,6 +66,7 @@ def test_bad_config(kwargs, message):
         DMMConfig(penalty_at="later")
 
 
+@pytest.mark.slow
 def test_comparison_in_worker_processes_writes_outputs(tmp_path):
     base = dataclasses.replace(SHORT, max_frames=1024, eval_every=512)
     results = run_comparison(base, {"dqn": None, "dmm": DMM}, seeds=[0], workers=2)
@@ -85,6 +88,7 @@ def test_dqn_solves_cartpole():
     assert result.frames_to_solve is not None, result.eval_history
 
 
+@pytest.mark.slow
 def test_warm_started_memory(tmp_path):
     from dmm_rl import FailureMemory
 

@@ -11,6 +11,8 @@ import torch
 from dmm_rl.dqn import DQN, DQNConfig
 from dmm_rl.run import gym_env
 
+pytestmark = pytest.mark.slow  # training runs (and torch.compile)
+
 CONFIG = DQNConfig(
     frames_per_batch=256,
     learning_starts=0,

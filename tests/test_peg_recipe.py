@@ -16,6 +16,8 @@ from tensordict.nn import TensorDictModule
 
 from dmm_rl.dqn import TrainResult, evaluate
 
+pytestmark = pytest.mark.slow  # MuJoCo training runs
+
 
 @pytest.fixture(scope="module")
 def recipe() -> ModuleType:

@@ -46,6 +46,7 @@ def pendulum_data(memory: FailureMemory, steps: int = 400):
     return env, env.rollout(steps, break_when_any_done=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dmm", [None, PENDULUM_DMM], ids=["sac", "sac-dmm"])
 def test_sac_runs_on_the_same_run_layer(dmm):
     result = train_sac(dataclasses.replace(TINY_SAC, dmm=dmm))
@@ -104,6 +105,7 @@ def test_dmm_reward_in_a_prioritized_replay_buffer():
     assert buffer.sample()["priority_weight"].isfinite().all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "logger, produced", [("tensorboard", "events.out.tfevents"), ("wandb", "offline-run")]
 )

@@ -50,6 +50,7 @@ def test_default_mapping_is_rl_zoo_cartpole():
     assert {k: kwargs[k] for k in rl_zoo} == rl_zoo
 
 
+@pytest.mark.slow
 def test_tiny_run_measured_like_ours(tmp_path):
     a = train_sb3(dataclasses.replace(TINY, log_dir=str(tmp_path)))
     assert a.agent == "sb3" and a.seed == 0 and a.frames == 1536 and a.frames_to_solve is None

@@ -16,6 +16,8 @@ from dmm_rl.experiments import cartpole, peg_insertion, shower
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.runner import run_comparison
 
+pytestmark = pytest.mark.slow  # a training run of every agent of every task
+
 
 class TiedQNet(torch.nn.Module):
     """A Q-network whose actions tie exactly, before and after any update: one learnt value for all."""

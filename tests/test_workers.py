@@ -17,6 +17,8 @@ from torchrl.envs.utils import check_env_specs
 
 from dmm_rl import DMMReward, FailureMemory, FailureRecorder, flagged, terminated_not_truncated
 
+pytestmark = pytest.mark.slow  # worker processes (ParallelEnv, collectors, spawn)
+
 
 def recorded_env(memory: FailureMemory | None) -> TransformedEnv:
     return TransformedEnv(GymEnv("CartPole-v1"), FailureRecorder(memory))
