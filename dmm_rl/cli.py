@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dmm_rl import experiments
 from dmm_rl.failure_log import load_failures, write_csv
 from dmm_rl.memory import FailureMemory
+from dmm_rl.runner import RunError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, RunError) as err:  # bad input (or every run failed): one line, no traceback
         print(f"dmm-rl {args.command}: error: {err}", file=sys.stderr)
         return 1
 

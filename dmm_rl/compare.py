@@ -13,7 +13,14 @@ from pathlib import Path
 
 from dmm_rl import experiments
 from dmm_rl.evidence import Protocol
-from dmm_rl.report import format_table, load_results, merge_results, summary_rows, write_outputs
+from dmm_rl.report import (
+    format_table,
+    load_results,
+    merge_results,
+    read_results,
+    summary_rows,
+    write_outputs,
+)
 from dmm_rl.runner import Peer, RunError, run_comparison, run_one, sweep_agents
 
 __all__ = [
@@ -32,7 +39,8 @@ __all__ = [
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Judges the runs of saved ``results.json`` files again (merged), and writes the outputs."""
+    """Judges the runs of saved ``results.json`` files again (merged), and writes the outputs; a bad file
+    or option exits with one line naming it (exit status 1, argparse's 2 for an option)."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -50,7 +58,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", help="keep only the runs of these seeds")
     parser.add_argument("--agents", nargs="+", help="keep only the runs of these agents, in this order")
     args = parser.parse_args(argv)
-    results, title, protocol = merge_results(args.results)
+    results, title, protocol = read_results(args.results, "python -m dmm_rl.compare")
     if args.seeds is not None:
         results = [r for r in results if r.seed in args.seeds]
     if args.agents is not None:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dmm_rl import validation
+from dmm_rl.kernels import AGGREGATES, KERNELS
 from dmm_rl.transforms.predicates import Predicate, terminated_not_truncated
 from dmm_rl.transforms.shaping import SHAPINGS
 
@@ -51,11 +52,22 @@ class DMMConfig:
     initial_memory: str | None = None  # a saved FailureMemory to start from (earlier runs, imported logs)
 
     def __post_init__(self) -> None:
-        validation.one_of(self.penalty_at, "penalty_at", "DMMConfig", ("sample", "collect"))
-        validation.one_of(self.shaping, "shaping", "DMMConfig", SHAPINGS)
-        validation.number(self.lam, "lam", "DMMConfig", ge=0)
+        """Every field checked here, as the memory and transforms would check it, so that a bad value is
+        refused when the config is made (before any run starts), not in each run's worker."""
+        owner = "DMMConfig"
+        validation.one_of(self.penalty_at, "penalty_at", owner, ("sample", "collect"))
+        validation.one_of(self.shaping, "shaping", owner, SHAPINGS)
+        validation.one_of(self.aggregate, "aggregate", owner, AGGREGATES)
+        validation.one_of(self.kernel, "kernel", owner, KERNELS)
+        validation.number(self.sigma, "sigma", owner, gt=0)
+        validation.number(self.lam, "lam", owner, ge=0)
+        validation.integer(self.capacity, "capacity", owner)
+        validation.integer(self.steps_before, "steps_before", owner)
+        validation.number(self.decay, "decay", owner, gt=0, le=1)
         if self.explore_beta is not None:
-            validation.number(self.explore_beta, "explore_beta", "DMMConfig")
+            validation.number(self.explore_beta, "explore_beta", owner)
+        for x in self.state_scale or ():
+            validation.number(x, "state_scale", owner, gt=0)
 
 
 @dataclass

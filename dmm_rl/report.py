@@ -148,32 +148,64 @@ _FILES = {
 
 def load_results(path: str | os.PathLike) -> tuple[list[TrainResult], str, Protocol | None]:
     """The runs, title and protocol (None for a file without one) of a ``results.json`` (or of a gzipped
-    ``results.json.gz``, as the curated results are kept)."""
+    ``results.json.gz``, as the curated results are kept). A file that is missing, unreadable or not a
+    comparison's results raises a ``ValueError`` (``FileNotFoundError`` when missing) naming it and what
+    is wrong in it."""
     path = Path(path)
-    raw = path.read_bytes()
-    payload = json.loads(gzip.decompress(raw) if path.suffix == ".gz" else raw)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such results file.")
+    try:
+        raw = path.read_bytes()
+        payload = json.loads(gzip.decompress(raw) if path.suffix == ".gz" else raw)
+    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a readable results file ({type(err).__name__}: {err}).") from None
+    if not isinstance(payload, dict) or not isinstance(payload.get("runs"), list):
+        got = type(payload.get("runs") if isinstance(payload, dict) else payload).__name__
+        raise ValueError(f"{path}: a results file holds a list of runs under 'runs', got {got}.")
     pairs = ("eval_history", "train_episodes", "failure_history")
-    runs = [
-        TrainResult(**{k: [tuple(p) for p in v] if k in pairs else v for k, v in r.items()})
-        for r in payload["runs"]
-    ]
+    runs = []
+    for i, r in enumerate(payload["runs"]):
+        try:
+            runs.append(TrainResult(**{k: [tuple(p) for p in v] if k in pairs else v for k, v in r.items()}))
+        except (AttributeError, TypeError) as err:
+            raise ValueError(f"{path}: run {i} is not a run's result ({err}).") from None
     saved = payload.get("protocol")
-    return runs, payload["title"], Protocol(**saved) if saved else None
+    try:
+        protocol = Protocol(**saved) if saved else None
+    except TypeError as err:
+        raise ValueError(f"{path}: its protocol is not one ({err}).") from None
+    return runs, str(payload.get("title", path.parent.name)), protocol
 
 
 def merge_results(paths: Sequence[str | os.PathLike]) -> tuple[list[TrainResult], str, Protocol | None]:
     """The runs of several ``results.json`` files as one comparison (e.g. agents run as separate commands);
-    a run (agent, seed) found twice is an error. The title and protocol are the first file's."""
-    runs, first = [], None
+    a run (agent, seed) found twice is an error naming the runs and their files. The title and protocol are
+    the first file's."""
+    runs, first, where = [], None, {}
     for path in paths:
         found, title, protocol = load_results(path)
+        for r in found:
+            where.setdefault((r.agent, r.seed), []).append(str(path))
         runs += found
         first = first or (title, protocol)
-    seen = [(r.agent, r.seed) for r in runs]
-    twice = sorted({run for run in seen if seen.count(run) > 1})
+    twice = {run: files for run, files in where.items() if len(files) > 1}
     if twice:
-        raise ValueError(f"merge_results: runs {twice} are in more than one of {list(map(str, paths))}.")
+        named = "; ".join(
+            f"agent {a} seed {s} in {' and '.join(files)}" for (a, s), files in sorted(twice.items())
+        )
+        raise ValueError(f"runs found twice (each run may be judged once): {named}.")
     return runs, *first
+
+
+def read_results(
+    paths: Sequence[str | os.PathLike], prog: str
+) -> tuple[list[TrainResult], str, Protocol | None]:
+    """:func:`merge_results` for a command line: a missing or bad file, or a run found twice, exits with one
+    line naming it (``<prog>: error: ...``, exit status 1), before anything is written."""
+    try:
+        return merge_results(paths)
+    except (ValueError, OSError) as err:
+        raise SystemExit(f"{prog}: error: {err}") from None
 
 
 # -- the training-curve figure ------------------------------------------------------------------------------

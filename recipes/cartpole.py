@@ -4,7 +4,9 @@ A thin caller of :mod:`dmm_rl.experiments.cartpole` (the same as ``dmm-rl compar
 ``--help`` lists the options.
 """
 
-from dmm_rl.experiments.cartpole import main
+import sys
+
+from dmm_rl.cli import main
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(["compare", "cartpole", *sys.argv[1:]]))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from dmm_rl import atomic
 from dmm_rl.experiments.peg_insertion import violation_rows
-from dmm_rl.report import format_table, merge_results
+from dmm_rl.report import format_table, read_results
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("results", nargs="+", help="results.json(.gz) files of peg --force-limit comparisons")
@@ -20,7 +20,7 @@ parser.add_argument("--out", required=True, help="folder for violations.md")
 parser.add_argument("--agents", nargs="+", help="keep only these agents, in this order")
 args = parser.parse_args()
 
-results, title, _ = merge_results(args.results)
+results, title, _ = read_results(args.results, "recipes/peg_force_limit.py")
 if args.agents is not None:
     results = sorted((r for r in results if r.agent in args.agents), key=lambda r: args.agents.index(r.agent))
 table = format_table(violation_rows(results))

@@ -4,7 +4,9 @@ A thin caller of :mod:`dmm_rl.experiments.peg_insertion` (the same as ``dmm-rl c
 ``--help`` lists the options.
 """
 
-from dmm_rl.experiments.peg_insertion import main
+import sys
+
+from dmm_rl.cli import main
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(["compare", "peg", *sys.argv[1:]]))

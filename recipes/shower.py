@@ -4,7 +4,9 @@ A thin caller of :mod:`dmm_rl.experiments.shower` (the same as ``dmm-rl compare 
 ``--help`` lists the options.
 """
 
-from dmm_rl.experiments.shower import main
+import sys
+
+from dmm_rl.cli import main
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(["compare", "shower", *sys.argv[1:]]))

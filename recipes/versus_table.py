@@ -30,7 +30,7 @@ from pathlib import Path
 
 from dmm_rl import atomic, experiments, stats
 from dmm_rl.evidence import LOWER_IS_BETTER, Protocol, interval, run_measures
-from dmm_rl.report import format_table, merge_results
+from dmm_rl.report import format_table, read_results
 
 MEASURES = ("steps_to_solve", "auc", "failures")
 
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
 
-    runs, _, protocol = merge_results(args.results)
+    runs, _, protocol = read_results(args.results, "recipes/versus_table.py")
     protocol = protocol or Protocol(experiments.load(args.task).target, max(r.frames for r in runs))
     measured = [run_measures(r, protocol) for r in runs]
     curated = [row for table in args.table for row in table_runs(Path(table))]

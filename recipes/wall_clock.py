@@ -20,7 +20,7 @@ from pathlib import Path
 
 from dmm_rl import atomic, stats
 from dmm_rl.evidence import interval
-from dmm_rl.report import format_table, merge_results
+from dmm_rl.report import format_table, read_results
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
 
-    runs, _, _ = merge_results(args.results)
+    runs, _, _ = read_results(args.results, "recipes/wall_clock.py")
     agents = list(dict.fromkeys(r.agent for r in runs))
     baseline = args.baseline or agents[0]
     if baseline not in agents:

@@ -24,6 +24,7 @@ def sweep(out: Path, *backend: str) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.slow
 def test_local_sweep_writes_the_evidence(tmp_path):
     payload = sweep(tmp_path)
     assert [(r["agent"], r["seed"]) for r in payload["runs"]] == [
@@ -146,7 +147,7 @@ def test_merging_saved_comparisons(tmp_path):
     report.write_outputs([result("dmm", 0, [(2000, 400.0)], 3)], two, "two", PROTOCOL)
     runs, title, protocol = report.merge_results([one / "results.json", two / "results.json"])
     assert [r.agent for r in runs] == ["dqn", "dmm"] and title == "one" and protocol == PROTOCOL
-    with pytest.raises(ValueError, match="more than one"):
+    with pytest.raises(ValueError, match="found twice"):
         report.merge_results([one / "results.json", one / "results.json"])
 
 
@@ -160,6 +161,7 @@ def flaky_env():
     return GymEnv("CartPole-v1")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_failing_run_is_reported_and_the_others_kept(workers):
     base = DQNConfig(

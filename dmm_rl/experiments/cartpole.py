@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dmm_rl.dqn import DMMConfig, DQNConfig
 from dmm_rl.experiments import Task, register
-from dmm_rl.experiments.recipe import base_config, compare, task_parser
+from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
 from dmm_rl.runner import Agent, Peer
 from dmm_rl.sb3_peer import train_sb3
 
@@ -69,9 +69,9 @@ AGENTS: dict[str, Agent] = {
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = task_parser(__doc__, AGENTS, frames=30_000, out="results/cartpole")
+    parser = task_parser(__doc__, AGENTS, frames=30_000, out="results/cartpole", task="cartpole")
     parser.add_argument("--save-memory", metavar="DIR", help="save each DMM run's final failure memory")
-    args = parser.parse_args(argv)
+    args = parse_options(parser, argv)
     base = base_config(BASE, args, TARGET)
     compare("cartpole", "CartPole-v1", base, AGENTS, args, TARGET, memory_dir=args.save_memory)
 

@@ -24,9 +24,9 @@ paper's Figs. 9-10), evidence.md and evidence.png (IQM and 95% CIs over seeds: :
 under ``--out``.
 
 The force-limit task (issue 17): ``--force-limit N --guarded-push [--safety-stop]``. A failure is then a
-push that ends above N newtons without inserting (:func:`envs.peg_insertion.force_above`), which the reward
-does not price; ``--guarded-push`` makes the push its own action (the five others move or rotate without
-pushing), so that the best policy meets no violation; ``--safety-stop`` ends the episode on one. The
+push that ends above N newtons without inserting (:func:`dmm_rl.envs.peg_insertion.force_above`), which the
+reward does not price; ``--guarded-push`` makes the push its own action (the five others move or rotate
+without pushing), so that the best policy meets no violation; ``--safety-stop`` ends the episode on one. The
 agents of this task add ``dqn-cost`` (the violating transition alone penalised by lam: Recovery RL's reward
 penalty), the warm starts (``dmm-warm``, ``dmm-explore-warm``: the memory imported from the CSV machine log
 ``FORCE_LOG``, see ``FORCE_DONOR``) and the learned safety critic (``safety-critic``, ``safety-critic-warm``,
@@ -50,12 +50,12 @@ from torchrl.envs import ObservationNorm, TransformedEnv
 
 from dmm_rl import atomic, safety, stats
 from dmm_rl.dqn import DMMConfig, DQNConfig
+from dmm_rl.envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt, force_above
 from dmm_rl.experiments import Task, register
-from dmm_rl.experiments.recipe import base_config, compare, run_title, task_parser
+from dmm_rl.experiments.recipe import base_config, compare, parse_options, run_title, task_parser
 from dmm_rl.report import format_table, moving_average
 from dmm_rl.runner import Agent, Peer
 from dmm_rl.training import TrainResult
-from envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt, force_above
 
 TASK = {"max_steps": 30, "success_reward": 1.0, "step_cost": 0.01, "start_angle_range_deg": 20.0}
 STARTS = [(hole, float(angle)) for hole in range(3) for angle in range(-20, 21, 2)]  # (hole index, degrees)
@@ -289,7 +289,7 @@ def task_options(args: Any) -> tuple[dict, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = task_parser(__doc__, FORCE_AGENTS, frames=20_000, out="results/peg_insertion")
+    parser = task_parser(__doc__, FORCE_AGENTS, frames=20_000, out="results/peg_insertion", task="peg")
     parser.add_argument(
         "--force-limit",
         type=float,
@@ -302,7 +302,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("--safety-stop", action="store_true", help="a push above the limit ends the episode")
     parser.add_argument("--save-memory", metavar="DIR", help="save each DMM run's final failure memory")
-    args = parser.parse_args(argv)
+    args = parse_options(parser, argv)
     if args.force_limit is not None and not (args.force_limit > 0 and np.isfinite(args.force_limit)):
         parser.error(f"--force-limit must be a finite number of newtons > 0, got {args.force_limit}")
     options, failure = task_options(args)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from dmm_rl import sac
 from dmm_rl.config import DMMConfig
 from dmm_rl.experiments import Task, register
-from dmm_rl.experiments.recipe import base_config, compare, task_parser
+from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
 from dmm_rl.runner import Agent
 from dmm_rl.sac import SACConfig
 
@@ -73,9 +73,9 @@ DOUBLE = Pendulum(
 
 
 def main(task: Pendulum, argv: Sequence[str] | None = None) -> None:
-    parser = task_parser(__doc__, task.agents, frames=task.frames, out=f"results/{task.name}")
+    parser = task_parser(__doc__, task.agents, frames=task.frames, out=f"results/{task.name}", task=task.name)
     parser.set_defaults(agent=["sac", "sac-dmm"])
-    args = parser.parse_args(argv)
+    args = parse_options(parser, argv)
     base = base_config(task.base, args, task.target)
     compare(task.name, task.title, base, task.agents, args, task.target, train=sac.train)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -16,18 +17,48 @@ from dmm_rl.runner import Agent, run_comparison, sweep_agents
 from dmm_rl.training import TrainResult
 
 
-def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argparse.ArgumentParser:
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number (not nan or inf)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+def task_parser(
+    doc: str, agents: Sequence[str], frames: int, out: str, task: str | None = None
+) -> argparse.ArgumentParser:
     """The options every task takes: ``--agent``, ``--seeds``/``--num-seeds``, ``--frames``, ``--no-stop``,
     ``--workers``, ``--async``, ``--out``, ``--backend``, the sweep (``--sigma``, ``--lam``) and the
-    checkpoints."""
-    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    checkpoints. Parse them with :func:`parse_options`, which also refuses a repeated seed."""
+    parser = argparse.ArgumentParser(
+        prog=f"dmm-rl compare {task}" if task else None,
+        description=doc,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--agent", "--agents", nargs="+", default=["dqn", "dmm"], choices=list(agents))
     seeds = parser.add_mutually_exclusive_group()
     seeds.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="the seeds (default 0 1 2)")
-    seeds.add_argument("--num-seeds", type=int, metavar="N", help="seeds 0 .. N-1 instead of --seeds")
-    parser.add_argument("--frames", type=int, default=frames, help="env steps per run at most")
+    seeds.add_argument(
+        "--num-seeds", type=positive_int, metavar="N", help="seeds 0 .. N-1 instead of --seeds"
+    )
+    parser.add_argument("--frames", type=positive_int, default=frames, help="env steps per run at most")
     parser.add_argument("--no-stop", action="store_true", help="train every frame, past the first solve")
-    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (one core each)")
+    parser.add_argument("--workers", type=positive_int, default=2, help="runs in parallel (one core each)")
     parser.add_argument(
         "--async",
         dest="async_collection",
@@ -42,12 +73,14 @@ def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argpa
     parser.add_argument("--backend", choices=["local", "ray"], default="local", help="local processes or Ray")
     parser.add_argument("--ray-address", help="the Ray cluster to use (ray.init(address=...)); default local")
     parser.add_argument(
-        "--sigma", type=float, nargs="+", help="sweep: each DMM agent at each of these sigmas"
+        "--sigma", type=finite_float, nargs="+", help="sweep: each DMM agent at each of these sigmas"
     )
-    parser.add_argument("--lam", type=float, nargs="+", help="sweep: each DMM agent at each of these lambdas")
+    parser.add_argument(
+        "--lam", type=finite_float, nargs="+", help="sweep: each DMM agent at each of these lambdas"
+    )
     parser.add_argument(
         "--checkpoint-every",
-        type=int,
+        type=positive_int,
         metavar="N",
         help="save a checkpoint of each run every N frames, in <out>/checkpoints/<agent>_seed<seed>",
     )
@@ -57,6 +90,17 @@ def task_parser(doc: str, agents: Sequence[str], frames: int, out: str) -> argpa
         help="continue the runs from their checkpoints in DIR (e.g. <out>/checkpoints); new ones go there",
     )
     return parser
+
+
+def parse_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """The parsed options, or the parser's error (one line, exit 2) for what no single option's type can
+    check: a seed or an agent given twice (two identical runs would narrow the intervals)."""
+    args = parser.parse_args(argv)
+    for name, values in (("--seeds", args.seeds), ("--agents", args.agent)):
+        twice = sorted({str(v) for v in values if values.count(v) > 1})
+        if twice:
+            parser.error(f"{name}: {', '.join(twice)} given more than once")
+    return args
 
 
 def seeds(args: argparse.Namespace) -> list[int]:
