@@ -16,6 +16,7 @@ _NAMES = {
     "DMMReward": "dmm_rl.transforms",
     "FailureMemory": "dmm_rl.memory",
     "FailureRecorder": "dmm_rl.transforms",
+    "cost_above": "dmm_rl.transforms",
     "flagged": "dmm_rl.transforms",
     "reward_below": "dmm_rl.transforms",
     "terminated_not_truncated": "dmm_rl.transforms",

@@ -9,7 +9,13 @@ budget of env steps (where unsolved runs are censored). Each run gives (:func:`r
 * ``auc``: the mean greedy evaluation return over the budget (0 before the first evaluation), the area
   under the training curve divided by the budget;
 * ``test``: the mean final greedy test return;
+* ``test_failure_rate``: the share of the final greedy test episodes that met a failure (the deployed
+  policy's failure rate; NaN where it was not counted);
+* ``train_return``: the mean env return of the training episodes (what the learner earned while learning);
 * ``failures``: the failures met in training (what a real machine pays for).
+
+A task without a solve threshold (``Protocol(threshold=None)``, e.g. a gymnasium env with no
+``reward_threshold`` and no ``--target``) has no solve measures: they are NaN and the tables leave them out.
 
 Per agent, :func:`evidence_rows` gives the IQM of each over seeds with its 95% bootstrap CI (seeds
 resampled within the task), the solved counts, and the probability that the agent's run beats the
@@ -27,8 +33,23 @@ import numpy as np
 from dmm_rl import atomic, stats
 from dmm_rl.training import TrainResult
 
-MEASURES = ("steps_to_solve", "steps_until_stays_solved", "auc", "test", "failures")
-LOWER_IS_BETTER = {"steps_to_solve": True, "steps_until_stays_solved": True, "failures": True}
+MEASURES = (
+    "steps_to_solve",
+    "steps_until_stays_solved",
+    "auc",
+    "test",
+    "test_failure_rate",
+    "train_return",
+    "failures",
+)
+LOWER_IS_BETTER = {
+    "steps_to_solve": True,
+    "steps_until_stays_solved": True,
+    "test_failure_rate": True,
+    "failures": True,
+}
+COMPARED = ("steps_to_solve", "auc", "train_return", "failures")  # the P(better than the baseline) columns
+SOLVE_MEASURES = ("steps_to_solve", "steps_until_stays_solved")
 
 
 @dataclass(frozen=True)
@@ -36,13 +57,13 @@ class Protocol:
     """How a task's runs are judged.
 
     Args:
-        threshold: the greedy evaluation mean that counts as solved.
+        threshold: the greedy evaluation mean that counts as solved; None: the task has none.
         budget: env steps per run; unsolved runs are censored here.
         baseline: the agent that the others are compared with.
         task: the :mod:`dmm_rl.experiments` task it belongs to (so a saved comparison can be judged again).
     """
 
-    threshold: float
+    threshold: float | None
     budget: int
     baseline: str = "dqn"
     task: str | None = None
@@ -58,8 +79,13 @@ class Protocol:
 
 def run_measures(run: TrainResult, protocol: Protocol) -> dict:
     """The measures of one run (see the module docstring), with the solved flags."""
-    solve, solved = stats.steps_to_solve(run.eval_history, protocol.threshold, protocol.budget)
-    stay, stayed = stats.steps_until_stays_solved(run.eval_history, protocol.threshold, protocol.budget)
+    if protocol.threshold is None:
+        solve = stay = float("nan")
+        solved = stayed = False
+    else:
+        solve, solved = stats.steps_to_solve(run.eval_history, protocol.threshold, protocol.budget)
+        stay, stayed = stats.steps_until_stays_solved(run.eval_history, protocol.threshold, protocol.budget)
+    counted = run.test_failures is not None and run.test_returns
     return {
         "agent": run.agent,
         "seed": run.seed,
@@ -69,6 +95,10 @@ def run_measures(run: TrainResult, protocol: Protocol) -> dict:
         "stays_solved": stayed,
         "auc": stats.area_under_curve(run.eval_history, protocol.budget) if run.eval_history else 0.0,
         "test": float(np.mean(run.test_returns)) if run.test_returns else float("nan"),
+        "test_failure_rate": run.test_failures / len(run.test_returns) if counted else float("nan"),
+        "train_return": float(np.mean([r for _, r in run.train_episodes]))
+        if run.train_episodes
+        else float("nan"),
         "failures": run.failures,
     }
 
@@ -82,17 +112,21 @@ def evidence_rows(results: Sequence[TrainResult], protocol: Protocol) -> list[di
     base = by_agent.get(protocol.baseline)
     rows = []
     for agent, runs in by_agent.items():
-        row = {
-            "agent": agent,
-            "runs": len(runs),
-            "solved": f"{sum(m['solved'] for m in runs)}/{len(runs)}",
-            "stays_solved": f"{sum(m['stays_solved'] for m in runs)}/{len(runs)}",
-        }
+        row = {"agent": agent, "runs": len(runs)}
+        if protocol.threshold is not None:
+            row["solved"] = f"{sum(m['solved'] for m in runs)}/{len(runs)}"
+            row["stays_solved"] = f"{sum(m['stays_solved'] for m in runs)}/{len(runs)}"
         for name in MEASURES:
+            if protocol.threshold is None and name in SOLVE_MEASURES:
+                continue
             values = [m[name] for m in runs if np.isfinite(m[name])]
             row[f"{name}_iqm"] = interval(values, "iqm") if values else None
         if base is not None and agent != protocol.baseline:
-            for name in ("steps_to_solve", "auc", "failures"):
+            for name in COMPARED:
+                if protocol.threshold is None and name in SOLVE_MEASURES:
+                    continue
+                if not all(np.isfinite(m[name]) for m in runs + base):
+                    continue
                 p = stats.probability_of_improvement(
                     [m[name] for m in runs],
                     [m[name] for m in base],
@@ -115,8 +149,11 @@ def measure_rows(results: Sequence[TrainResult], protocol: Protocol) -> list[dic
     rows = []
     for r in results:
         m = run_measures(r, protocol)
-        m["auc"] = round(m["auc"], 1)
-        m["test"] = round(m["test"], 1)
+        for name, digits in (("auc", 1), ("test", 1), ("test_failure_rate", 2), ("train_return", 2)):
+            m[name] = round(m[name], digits)
+        if protocol.threshold is None:
+            for name in (*SOLVE_MEASURES, "solved", "stays_solved"):
+                del m[name]
         rows.append(m)
     return rows
 
@@ -168,7 +205,8 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
     for ax in (ax_eval, *axes[1:-2]):
         ax.xaxis.set_major_formatter(thousands)
     ax_bar.yaxis.set_major_formatter(thousands)
-    ax_eval.axhline(protocol.threshold, color="grey", ls=":", lw=1)
+    if protocol.threshold is not None:
+        ax_eval.axhline(protocol.threshold, color="grey", ls=":", lw=1)
     ax_eval.set(title="greedy evaluation return", xlabel="env steps", ylabel="return")
     ax_eval.legend(fontsize=8)
     axes[1].set(title="cumulative training failures", xlabel="env steps", ylabel="failures")
@@ -184,8 +222,11 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
                 patch_artist=True,
                 boxprops={"facecolor": colors[agent], "alpha": 0.4},
             )
-        values = [m["steps_to_solve"] for m in rows if m["agent"] == agent]
-        censored = any(not m["solved"] for m in rows if m["agent"] == agent)
+        if protocol.threshold is None:  # no solve measure: the bars show the training failures
+            values, censored = [m["failures"] for m in rows if m["agent"] == agent], False
+        else:
+            values = [m["steps_to_solve"] for m in rows if m["agent"] == agent]
+            censored = any(not m["solved"] for m in rows if m["agent"] == agent)
         est = stats.interval_estimate(values, "iqm")
         ax_bar.bar(
             i,
@@ -198,7 +239,10 @@ def plot_evidence(results: Sequence[TrainResult], protocol: Protocol, path: str 
         )
     ax_test.set(title="final greedy test returns", xticks=positions)
     ax_test.set_xticklabels(agents, rotation=30, ha="right")
-    ax_bar.set(title="IQM steps to solve (95% CI)", xticks=positions, ylabel="env steps")
+    if protocol.threshold is None:
+        ax_bar.set(title="IQM training failures (95% CI)", xticks=positions, ylabel="failures")
+    else:
+        ax_bar.set(title="IQM steps to solve (95% CI)", xticks=positions, ylabel="env steps")
     ax_bar.set_xticklabels(agents, rotation=30, ha="right")
     fig.suptitle(title)
     fig.tight_layout()

@@ -27,7 +27,10 @@ from dmm_rl.training import TrainResult
 
 
 def frames_to_solve(run: TrainResult, protocol: Protocol) -> int | None:
-    """The frames of the run's first greedy evaluation at the threshold, or None."""
+    """The frames of the run's first greedy evaluation at the threshold, or None (also for a task with no
+    threshold)."""
+    if protocol.threshold is None:
+        return None
     steps, solved = stats.steps_to_solve(run.eval_history, protocol.threshold, protocol.budget)
     return int(steps) if solved else None
 
@@ -62,7 +65,7 @@ def summary_rows(results: Sequence[TrainResult], protocol: Protocol) -> list[dic
             {
                 "agent": agent,
                 "runs": len(runs),
-                "solved": sum(not math.isinf(v) for v in solve),
+                "solved": sum(not math.isinf(v) for v in solve) if protocol.threshold is not None else None,
                 "median_frames_to_solve": None if median == float("inf") else int(median),
                 "mean_frames_to_solve_ci95": _mean_ci(solve),
                 "test_mean": round(statistics.fmean(test_means), 1) if test_means else None,

@@ -11,10 +11,11 @@ returns a :class:`~dmm_rl.dqn.TrainResult` measured as :class:`~dmm_rl.training.
 * the run stops after the block whose greedy mean reaches ``target_return`` (unless it is None), before any
   further env step, or at ``max_frames`` rounded up to whole blocks;
 * ``train_episodes`` holds the env return of each finished training episode, stamped with the frames at the
-  end of its block; ``failures`` counts the terminated-not-truncated ones; ``losses`` the mean Huber loss of
+  end of its block; ``failures`` counts the failing steps (terminated and not truncated, or the
+  ``step_failure`` given, e.g. highway-env's ``info["crashed"]``); ``losses`` the mean Huber loss of
   each training block (SB3's ``train/loss``); ``wall_time_s`` covers training and periodic evaluation and
   ``env_steps_per_s`` leaves the evaluation out; ``test_returns`` are ``test_episodes`` greedy episodes on
-  the eval env after training.
+  the eval env after training, ``test_failures`` how many of them met a failure.
 
 stable-baselines3 is an optional extra: ``pip install "dmm_rl[bench]"``.
 """
@@ -25,6 +26,7 @@ import functools
 import os
 import statistics
 import time
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium
@@ -37,7 +39,14 @@ from dmm_rl.training import TrainResult
 from dmm_rl.transforms import terminated_not_truncated
 
 RL_ZOO_TARGET_UPDATE_INTERVAL = 10  # rl-zoo's CartPole-v1 value, in env steps: one refresh per 256-step block
-_EPISODE = "dmm_rl_episode"  # info key of a finished episode: (env return, terminated, truncated)
+_EPISODE = "dmm_rl_episode"  # info key of a finished episode: its env return
+_FAILED = "dmm_rl_failed"  # info key of every step: whether it is a failure
+StepFailure = Callable[[bool, bool, float, dict], bool]  # (terminated, truncated, reward, info) -> failed
+
+
+def terminated_step(terminated: bool, truncated: bool, reward: float, info: dict) -> bool:
+    """The default failure of a gymnasium step: terminated and not truncated (as the TorchRL agents')."""
+    return bool(terminated and not truncated)
 
 
 def sb3_target_update_interval(config: DQNConfig) -> int:
@@ -61,7 +70,7 @@ def sb3_target_update_interval(config: DQNConfig) -> int:
     return blocks * config.frames_per_batch
 
 
-def sb3_kwargs(config: DQNConfig) -> dict[str, Any]:
+def sb3_kwargs(config: DQNConfig, step_failure: StepFailure | None = None) -> dict[str, Any]:
     """Keyword arguments of ``stable_baselines3.DQN("MlpPolicy", env, **kwargs)`` with ``config``'s settings.
 
     For the default config they are rl-zoo's CartPole-v1 DQN: lr 2.3e-3, batch 64, buffer 1e5, learning
@@ -69,7 +78,7 @@ def sb3_kwargs(config: DQNConfig) -> dict[str, Any]:
     exploration_fraction 0.16 (of 5e4 steps), final eps 0.04, net_arch [256, 256]. Train with
     ``model.learn(total_timesteps=config.max_frames)`` (the exploration fraction is of that).
     """
-    check_config(config)
+    check_config(config, step_failure)
     return {
         "learning_rate": config.lr,
         "buffer_size": config.buffer_size,
@@ -90,7 +99,7 @@ def sb3_kwargs(config: DQNConfig) -> dict[str, Any]:
     }
 
 
-def check_config(config: DQNConfig) -> None:
+def check_config(config: DQNConfig, step_failure: StepFailure | None = None) -> None:
     """Raises a ValueError for settings SB3's DQN cannot run as our DQN would."""
     if config.dmm is not None:
         raise ValueError("sb3_peer: the SB3 peer is plain DQN; config.dmm must be None.")
@@ -103,10 +112,10 @@ def check_config(config: DQNConfig) -> None:
         )
     if config.checkpoint_every is not None:
         raise ValueError("sb3_peer: the SB3 peer does not checkpoint; config.checkpoint_every must be None.")
-    if config.failure is not terminated_not_truncated:
+    if config.failure is not terminated_not_truncated and step_failure is None:
         raise ValueError(
-            "sb3_peer: the SB3 peer counts terminated episodes as failures; config.failure must be "
-            "terminated_not_truncated."
+            "sb3_peer: the SB3 peer counts terminated episodes as failures unless given the same failure "
+            "on gymnasium steps (step_failure); config.failure must be terminated_not_truncated."
         )
     sb3_target_update_interval(config)
 
@@ -116,32 +125,40 @@ def train_sb3(
     make_env: EnvFactory | None = None,
     make_eval_env: EnvFactory | None = None,
     resume: str | os.PathLike | None = None,
+    *,
+    gym_env: Callable[[], gymnasium.Env] | None = None,
+    step_failure: StepFailure | None = None,
 ) -> TrainResult:
-    """Trains SB3's DQN on ``gymnasium.make(config.env_id)`` with ``config``'s settings; a drop-in for
-    :func:`dmm_rl.dqn.train` in a runner (see the module docstring for what is measured).
+    """Trains SB3's DQN on ``gymnasium.make(config.env_id)`` (or ``gym_env()``) with ``config``'s settings; a
+    drop-in for :func:`dmm_rl.dqn.train` in a runner (see the module docstring for what is measured).
 
-    ``make_env``, ``make_eval_env`` and ``resume`` exist for that signature only: SB3 runs gymnasium envs
-    made from ``config.env_id``, not TorchRL env factories, and the peer neither checkpoints nor resumes, so
-    anything but None raises a ValueError. ``result.actor`` is SB3's ``DQNPolicy`` (call its ``predict``),
-    not a TorchRL actor; ``result.memory`` is None.
+    ``make_env``, ``make_eval_env`` and ``resume`` exist for that signature: SB3 runs gymnasium envs, not
+    TorchRL env factories, and the peer neither checkpoints nor resumes. Without ``gym_env``, a TorchRL
+    factory or a ``resume`` raises a ValueError; with it (a picklable function making the gymnasium env the
+    TorchRL factories wrap, as :mod:`dmm_rl.experiments.gym` gives), the TorchRL factories are the TorchRL
+    agents' and are not used. ``step_failure`` is the run's failure on gymnasium steps (default: terminated
+    and not truncated). ``result.actor`` is SB3's ``DQNPolicy`` (call its ``predict``), not a TorchRL actor;
+    ``result.memory`` is None.
     """
-    if make_env is not None or make_eval_env is not None:
+    if gym_env is None and (make_env is not None or make_eval_env is not None):
         raise ValueError(
             "train_sb3: TorchRL env factories (make_env, make_eval_env) are not supported; SB3 runs "
-            "gymnasium.make(config.env_id). Pass None and set config.env_id to a gymnasium id."
+            "gymnasium.make(config.env_id) (or gym_env()). Pass None and set config.env_id to a gymnasium id."
         )
     if resume is not None:
         raise ValueError(f"train_sb3: the SB3 peer cannot resume a checkpoint (got resume={resume!r}).")
-    kwargs = sb3_kwargs(config)  # checks the config
+    kwargs = sb3_kwargs(config, step_failure)  # checks the config
     peer_dqn, measure = _sb3_classes()
     c = config
+    failed_at = step_failure or terminated_step
     threads = torch.get_num_threads()
     env = eval_env = bar = None
     try:
         torch.set_num_threads(c.num_threads)
-        env, eval_env = _make_gym_env(c.env_id), _make_gym_env(c.env_id)
+        env, eval_env = (_checked_gym_env(gym_env() if gym_env else _make_gym_env(c.env_id)) for _ in "ab")
+        env, eval_env = _EpisodeInfo(env, failed_at), _EpisodeInfo(eval_env, failed_at)
         eval_env.reset(seed=c.seed + 10_000)  # seeded once; each episode resets on from there (as ours)
-        model = peer_dqn("MlpPolicy", _EpisodeInfo(env), **kwargs)
+        model = peer_dqn("MlpPolicy", env, **kwargs)
         logger = CSVLogger(c.run_name, log_dir=c.log_dir) if c.log_dir else None
         bar = tqdm(total=c.max_frames, desc=c.run_name, unit="frame", leave=False, disable=not c.progress)
         callback = measure(c, model, eval_env, logger, bar)
@@ -153,7 +170,8 @@ def train_sb3(
         result.wall_time_s = time.perf_counter() - start
         busy = result.wall_time_s - callback.eval_time
         result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
-        result.test_returns = greedy_returns(model, eval_env, c.test_episodes)
+        result.test_returns, failed = greedy_episodes(model, eval_env, c.test_episodes)
+        result.test_failures = sum(failed)
         result.actor = model.policy
         return result
     finally:
@@ -163,41 +181,59 @@ def train_sb3(
         torch.set_num_threads(threads)
 
 
-def greedy_returns(model, env: gymnasium.Env, episodes: int, max_steps: int = 100_000) -> list[float]:
+def greedy_episodes(
+    model, env: gymnasium.Env, episodes: int, max_steps: int = 100_000
+) -> tuple[list[float], list[bool]]:
     """Env returns of ``episodes`` greedy episodes (``model.predict(obs, deterministic=True)``), each
-    starting from an unseeded reset of ``env``."""
-    returns = []
+    starting from an unseeded reset of ``env``, and whether each met a failure (an :class:`_EpisodeInfo`
+    env marks them)."""
+    returns, failed = [], []
     for _ in range(episodes):
         obs, _ = env.reset()
-        total = 0.0
+        total, any_failure = 0.0, False
         for _ in range(max_steps):
             action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action.item())
+            obs, reward, terminated, truncated, info = env.step(action.item())
             total += float(reward)
+            any_failure = any_failure or bool(info.get(_FAILED, False))
             if terminated or truncated:
                 break
         returns.append(total)
-    return returns
+        failed.append(any_failure)
+    return returns, failed
+
+
+def greedy_returns(model, env: gymnasium.Env, episodes: int, max_steps: int = 100_000) -> list[float]:
+    """Env returns of ``episodes`` greedy episodes (:func:`greedy_episodes` without the failures)."""
+    return greedy_episodes(model, env, episodes, max_steps)[0]
 
 
 def _make_gym_env(env_id: str) -> gymnasium.Env:
     try:
-        env = gymnasium.make(env_id)
+        return gymnasium.make(env_id)
     except gymnasium.error.Error as err:
         raise ValueError(
             f"train_sb3: config.env_id must be a gymnasium id, got {env_id!r} ({err})."
         ) from None
+
+
+def _checked_gym_env(env: gymnasium.Env) -> gymnasium.Env:
     if not isinstance(env.action_space, gymnasium.spaces.Discrete):
         env.close()
         raise ValueError(
-            f"train_sb3: SB3's DQN needs a discrete action space; {env_id} has {env.action_space}."
+            f"train_sb3: SB3's DQN needs a discrete action space; the env has {env.action_space}."
         )
     return env
 
 
 class _EpisodeInfo(gymnasium.Wrapper):
-    """Puts ``(env return, terminated, truncated)`` in the info of an episode's last step: SB3's VecEnv
-    keeps only ``truncated and not terminated``, and Monitor rounds the return."""
+    """Marks every step's failure (``failed_at(terminated, truncated, reward, info)``) and puts the episode's
+    env return in the info of its last step: SB3's VecEnv keeps only ``truncated and not terminated``, and
+    Monitor rounds the return."""
+
+    def __init__(self, env: gymnasium.Env, failed_at: StepFailure = terminated_step) -> None:
+        super().__init__(env)
+        self.failed_at = failed_at
 
     def reset(self, **kwargs):
         self._return = 0.0
@@ -206,8 +242,9 @@ class _EpisodeInfo(gymnasium.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._return += float(reward)
+        info = {**info, _FAILED: self.failed_at(terminated, truncated, float(reward), info)}
         if terminated or truncated:
-            info = {**info, _EPISODE: (self._return, bool(terminated), bool(truncated))}
+            info[_EPISODE] = self._return
         return obs, reward, terminated, truncated, info
 
 
@@ -249,10 +286,9 @@ def _sb3_classes() -> tuple[type, type]:
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
+                self.result.failures += int(info[_FAILED])
                 if _EPISODE in info:
-                    ret, terminated, truncated = info[_EPISODE]
-                    self.block_returns.append(ret)
-                    self.result.failures += int(terminated and not truncated)
+                    self.block_returns.append(info[_EPISODE])
             return True
 
         def _on_rollout_end(self) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import statistics
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,7 +24,7 @@ from tqdm.auto import tqdm
 
 from dmm_rl.config import RunConfig
 from dmm_rl.memory import FailureMemory
-from dmm_rl.transforms.predicates import failure_mask
+from dmm_rl.transforms.predicates import Predicate, failure_mask
 
 
 @dataclass
@@ -37,6 +38,7 @@ class TrainResult:
     eval_history: list[tuple[int, float]] = field(default_factory=list)  # (frames, greedy mean return)
     train_episodes: list[tuple[int, float]] = field(default_factory=list)  # (frames at end, env return)
     test_returns: list[float] = field(default_factory=list)
+    test_failures: int | None = None  # final greedy test episodes that met a failure (None: not counted)
     failures: int = 0  # training transitions that the task's failure predicate marks
     failure_history: list[tuple[int, int]] = field(default_factory=list)  # (frames, failures so far)
     losses: list[float] = field(default_factory=list)  # mean loss per training block
@@ -55,15 +57,40 @@ class TrainResult:
 
 
 @torch.no_grad()
-def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int = 100_000) -> list[float]:
-    """Returns of greedy episodes: ``episodes`` rollouts, each giving one return per sub-env of a batched env
-    (a batched eval env runs until its first sub-env is done, so give its sub-envs one episode length)."""
-    returns = []
+def greedy_episodes(
+    env: EnvBase,
+    actor: torch.nn.Module,
+    episodes: int,
+    failure: Predicate | None = None,
+    max_steps: int = 100_000,
+) -> tuple[list[float], list[bool] | None]:
+    """Returns of greedy episodes, and whether each met a failure (by ``failure``; None without one, or when
+    ``failure`` reads a key the env does not write, with a warning): ``episodes`` rollouts, each giving one
+    episode per sub-env of a batched env (a batched eval env runs until its first sub-env is done, so give
+    its sub-envs one episode length)."""
+    returns, failed = [], [] if failure is not None else None
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             rollout = env.rollout(max_steps, actor, break_when_any_done=True)
-            returns += rollout["next", "reward"].sum(dim=rollout.ndim - 1).flatten().tolist()
-    return returns
+            time_dim = rollout.ndim - 1
+            returns += rollout["next", "reward"].sum(dim=time_dim).flatten().tolist()
+            if failed is not None:
+                try:
+                    failed += failure_mask(failure, rollout).any(dim=time_dim).flatten().tolist()
+                except KeyError as err:
+                    warnings.warn(
+                        f"the failure predicate reads {err} that the evaluation env does not write: its "
+                        "greedy episodes' failures are not counted.",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+                    failed = None
+    return returns, failed
+
+
+def evaluate(env: EnvBase, actor: torch.nn.Module, episodes: int, max_steps: int = 100_000) -> list[float]:
+    """Returns of greedy episodes (:func:`greedy_episodes` without the failures)."""
+    return greedy_episodes(env, actor, episodes, max_steps=max_steps)[0]
 
 
 def make_logger(config: RunConfig):
@@ -136,7 +163,10 @@ class Trainer:
             result.wall_time_s = time.perf_counter() - start
             busy = result.wall_time_s - self.eval_time - self.checkpoint_time
             result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
-            result.test_returns = evaluate(self.eval_env, self.agent.actor, c.test_episodes)
+            result.test_returns, failed = greedy_episodes(
+                self.eval_env, self.agent.actor, c.test_episodes, c.failure
+            )
+            result.test_failures = None if failed is None else sum(failed)
         finally:
             bar.close()
         result.actor, result.memory = self.agent.actor, self.agent.memory

@@ -18,15 +18,18 @@ BUILTIN = {
     "peg": "dmm_rl.experiments.peg_insertion",
     "pendulum": "dmm_rl.experiments.pendulum",
     "double-pendulum": "dmm_rl.experiments.pendulum",
+    "gym": "dmm_rl.experiments.gym",
+    "highway": "dmm_rl.experiments.highway",
 }
 
 
 @dataclass(frozen=True)
 class Task:
-    """A registered comparison: its name, its solve threshold (to judge saved runs again) and its command."""
+    """A registered comparison: its name, its solve threshold (to judge saved runs again; None: it has none,
+    or it depends on the env, as for ``gym``) and its command."""
 
     name: str
-    target: float
+    target: float | None
     main: Callable[[Sequence[str] | None], None]
 
 

@@ -96,7 +96,7 @@ def parse_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -
     """The parsed options, or the parser's error (one line, exit 2) for what no single option's type can
     check: a seed or an agent given twice (two identical runs would narrow the intervals)."""
     args = parser.parse_args(argv)
-    for name, values in (("--seeds", args.seeds), ("--agents", args.agent)):
+    for name, values in (("--seeds", args.seeds or []), ("--agents", args.agent or [])):
         twice = sorted({str(v) for v in values if values.count(v) > 1})
         if twice:
             parser.error(f"{name}: {', '.join(twice)} given more than once")

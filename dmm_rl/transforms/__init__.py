@@ -7,6 +7,7 @@ forms of :mod:`.shaping`, with :mod:`.replay_cache` keeping partial penalties in
 
 from dmm_rl.transforms.predicates import (
     Predicate,
+    cost_above,
     failure_mask,
     flagged,
     reward_below,
@@ -23,6 +24,7 @@ __all__ = [
     "DMMReward",
     "FailureRecorder",
     "Predicate",
+    "cost_above",
     "failure_mask",
     "flagged",
     "reward_below",

@@ -23,25 +23,42 @@ def terminated_not_truncated(transition: TensorDictBase) -> torch.Tensor:
     return terminated & ~truncated if truncated is not None else terminated
 
 
-def reward_below(threshold: float, reward_key: NestedKey = ("next", "reward")) -> Predicate:
-    """A predicate that marks the transitions whose reward is below ``threshold`` as failures."""
+class reward_below:  # noqa: N801 - a predicate factory, named like a function
+    """A predicate that marks the transitions whose reward is below ``threshold`` as failures. A class, so
+    that it pickles to worker processes; its ``__name__`` (``reward_below(-1)``) names it in fingerprints."""
 
-    def predicate(transition: TensorDictBase) -> torch.Tensor:
-        return transition.get(reward_key) < threshold
+    def __init__(self, threshold: float, reward_key: NestedKey = ("next", "reward")) -> None:
+        self.threshold, self.reward_key = threshold, reward_key
+        self.__name__ = f"reward_below({threshold:g})"
 
-    predicate.__name__ = f"reward_below({threshold:g})"
-    return predicate
+    def __call__(self, transition: TensorDictBase) -> torch.Tensor:
+        return transition.get(self.reward_key) < self.threshold
 
 
-def flagged(key: NestedKey = ("next", "failure")) -> Predicate:
-    """A predicate that reads the failure mark a :class:`~dmm_rl.FailureRecorder` wrote (in another process,
-    on another machine): for the learner's buffer to add the failures that travelled in the data."""
+class cost_above:  # noqa: N801 - a predicate factory, named like a function
+    """A predicate that marks the transitions whose cost is above ``threshold`` as failures (``"cost"`` is
+    the entry TorchRL's Safety-Gymnasium wrapper writes: a constraint signal beside the reward)."""
 
-    def predicate(transition: TensorDictBase) -> torch.Tensor:
-        return transition.get(key)
+    def __init__(self, threshold: float, cost_key: NestedKey = ("next", "cost")) -> None:
+        self.threshold, self.cost_key = threshold, cost_key
+        self.__name__ = f"cost_above({threshold:g})"
 
-    predicate.__name__ = f"flagged({key!r})"
-    return predicate
+    def __call__(self, transition: TensorDictBase) -> torch.Tensor:
+        return transition.get(self.cost_key) > self.threshold
+
+
+class flagged:  # noqa: N801 - a predicate factory, named like a function
+    """A predicate that reads a boolean mark of each transition: the failure mark a
+    :class:`~dmm_rl.FailureRecorder` wrote (in another process, on another machine; the default), for the
+    learner's buffer to add the failures that travelled in the data, or any flag an env writes (e.g.
+    highway-env's ``("next", "crashed")`` read from its info)."""
+
+    def __init__(self, key: NestedKey = ("next", "failure")) -> None:
+        self.key = key
+        self.__name__ = f"flagged({key!r})"
+
+    def __call__(self, transition: TensorDictBase) -> torch.Tensor:
+        return transition.get(self.key)
 
 
 def failure_mask(predicate: Predicate, transition: TensorDictBase) -> torch.Tensor:

@@ -1,0 +1,457 @@
+"""Any gymnasium environment as a comparison: your own env on the command line, with every task's outputs.
+
+    dmm-rl compare gym --env-id LunarLander-v3 --agents dqn dmm sb3 --num-seeds 5 --frames 100000
+    dmm-rl compare gym --env-id highway-fast-v0 --import highway_env --failure info:crashed
+    dmm-rl compare gym --env-factory my_project.envs:make_arm --failure "cost>0" --target 200
+
+The env is a registered gymnasium id (``--env-id``; ``--import MODULE`` first imports a plugin package that
+registers it) or a factory ``module:function`` returning a gymnasium or a TorchRL env (``--env-factory``).
+What a failure is (``--failure``): ``terminated`` (terminated and not truncated, the default), ``info:KEY``
+(the step's ``info[KEY]`` is true, e.g. highway-env's ``info:crashed``), ``reward<X`` (a reward below X) or
+``cost>X`` (a ``cost`` above X: the entry TorchRL's Safety-Gymnasium wrapper writes, read from the info when
+the env keeps it there). Solved = a greedy evaluation mean at ``--target`` (default: the env spec's
+``reward_threshold``; none: no solve measures). Observations of any shape and dtype are flattened and cast
+to float32 for the networks and the memory; a dict observation needs ``--observation-key``. The DMM's
+distances divide the state by ``--state-scale`` (default ``auto``: half the observation space's range where
+its bounds are finite, else the raw state; the run's title says which).
+
+A discrete action space gets the DQN agents (``dqn``, ``sb3``, ``dmm``: the bounded penalty, max, sigma 0.3,
+lam 0.5, which is trap-free only where every step's reward exceeds lam; ``dmm-explore``: failure-aware
+exploration), a continuous one the SAC agents (``sac``, ``sac-dmm``). The defaults are the
+:class:`~dmm_rl.dqn.DQNConfig` / :class:`~dmm_rl.sac.SACConfig` ones (SB3 rl-zoo's CartPole DQN; SAC's usual);
+``--set NAME=VALUE`` changes any of their fields (``--set lr=5e-4 gamma=0.8 hidden=(256,256)``). Bad input
+(an unknown id, with the close matches; a plugin that does not import; an info key the env never writes, on a
+short random rollout; a threshold that is not a number) is refused before any run starts.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import difflib
+import functools
+import importlib
+import math
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import torch
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import (
+    Compose,
+    DTypeCastTransform,
+    EnvBase,
+    ExcludeTransform,
+    FlattenObservation,
+    GymWrapper,
+    RenameTransform,
+    TransformedEnv,
+    UnsqueezeTransform,
+)
+from torchrl.envs.gym_like import BaseInfoDictReader
+
+from dmm_rl import dqn, sac
+from dmm_rl.config import DMMConfig, RunConfig
+from dmm_rl.experiments import Task, register
+from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
+from dmm_rl.runner import Agent, Peer
+from dmm_rl.sb3_peer import train_sb3
+from dmm_rl.transforms.predicates import (
+    Predicate,
+    cost_above,
+    flagged,
+    reward_below,
+    terminated_not_truncated,
+)
+
+CHECK_STEPS = 500  # random steps of the rollout that checks an info key is written
+
+
+@dataclass(frozen=True)
+class Failure:
+    """What a failure is, as the command line says it: ``terminated``, ``info:KEY``, ``reward<X``, ``cost>X``;
+    a :meth:`predicate` for the TorchRL agents and :meth:`of_step` for gymnasium steps (the SB3 peer)."""
+
+    kind: str = "terminated"  # "terminated", "info", "reward" or "cost"
+    key: str | None = None  # the info key ("info"), "cost" for "cost"
+    threshold: float | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> Failure:
+        """The failure of ``text``, or a ValueError saying the four forms."""
+        text = text.strip()
+        if text == "terminated":
+            return cls()
+        if text.startswith("info:") and len(text) > len("info:"):
+            return cls("info", text[len("info:") :])
+        found = re.fullmatch(r"(reward)\s*<\s*(\S+)|(cost)\s*>\s*(\S+)", text)
+        if found:
+            kind, number = (found[1], found[2]) if found[1] else (found[3], found[4])
+            try:
+                threshold = float(number)
+            except ValueError:
+                threshold = math.nan
+            if not math.isfinite(threshold):
+                raise ValueError(f"--failure {text!r}: the threshold {number!r} is not a finite number.")
+            return cls(kind, "cost" if kind == "cost" else None, threshold)
+        raise ValueError(
+            f"--failure {text!r}: say 'terminated', 'info:KEY' (info[KEY] true), 'reward<X' or 'cost>X'."
+        )
+
+    def __str__(self) -> str:
+        if self.kind == "info":
+            return f"info:{self.key}"
+        if self.kind in ("reward", "cost"):
+            return f"{self.kind}{'<' if self.kind == 'reward' else '>'}{self.threshold:g}"
+        return "terminated"
+
+    @property
+    def info_key(self) -> str | None:
+        """The info entry the TorchRL env must read into its data (None: it reads none)."""
+        return self.key
+
+    def predicate(self) -> Predicate:
+        """The failure of a transition tensordict (:mod:`dmm_rl.transforms.predicates`)."""
+        if self.kind == "info":
+            return flagged(("next", self.key))
+        if self.kind == "reward":
+            return reward_below(self.threshold)
+        if self.kind == "cost":
+            return cost_above(self.threshold)
+        return terminated_not_truncated
+
+    def of_step(self, terminated: bool, truncated: bool, reward: float, info: dict) -> bool:
+        """The failure of one gymnasium step (what the SB3 peer counts)."""
+        if self.kind == "info":
+            return bool(info.get(self.key, False))
+        if self.kind == "reward":
+            return reward < self.threshold
+        if self.kind == "cost":
+            return float(info.get("cost", 0.0)) > self.threshold
+        return bool(terminated and not truncated)
+
+
+@dataclass(frozen=True)
+class GymSource:
+    """Where a user's env comes from (picklable, so that worker processes build the same one): a gymnasium
+    id or a ``module:function`` factory, the plugin modules to import first, the observation key of a dict
+    observation, and the info entries to read into the data."""
+
+    env_id: str | None = None
+    factory: str | None = None
+    imports: tuple[str, ...] = ()
+    observation_key: str | None = None
+    info_keys: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        return self.env_id or self.factory or "?"
+
+
+def _function(path: str) -> Callable:
+    module, _, name = path.partition(":")
+    if not module or not name:
+        raise ValueError(f"--env-factory {path!r}: give it as module:function.")
+    try:
+        function = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as err:
+        raise ValueError(f"--env-factory {path!r}: {type(err).__name__}: {err}") from None
+    if not callable(function):
+        raise ValueError(f"--env-factory {path!r}: {name} is not callable.")
+    return function
+
+
+def gymnasium_env(source: GymSource) -> gymnasium.Env | EnvBase:
+    """The user's env as made: a gymnasium env (or whatever the factory returns), plugins imported first."""
+    for module in source.imports:
+        try:
+            importlib.import_module(module)
+        except ImportError as err:
+            raise ValueError(
+                f"--import {module}: it does not import ({type(err).__name__}: {err})."
+            ) from None
+    if source.factory is not None:
+        return _function(source.factory)()
+    try:
+        return gymnasium.make(source.env_id)
+    except gymnasium.error.Error as err:
+        close = difflib.get_close_matches(source.env_id, list(gymnasium.registry), n=5, cutoff=0.5)
+        hint = f"; close matches: {', '.join(close)}" if close else ""
+        plugin = "" if source.imports else " (a plugin's id needs --import PACKAGE)"
+        raise ValueError(f"--env-id {source.env_id}: not a registered gymnasium id{plugin}{hint}.") from err
+
+
+class InfoEntries(BaseInfoDictReader):
+    """Reads info entries into the data as tensors of their specs (a missing entry reads as the spec's zero).
+    TorchRL's ``default_info_dict_reader`` wants numpy values, as vectorised envs give; a plain gymnasium
+    env's info holds Python bools and floats (highway-env's ``crashed``)."""
+
+    def __init__(self, keys: Sequence[str]) -> None:
+        specs = {k: Unbounded((), dtype=torch.float32 if k == "cost" else torch.bool) for k in keys}
+        self._spec = Composite(specs, shape=[])
+
+    def __call__(self, info_dict: dict, tensordict):
+        for key, spec in self._spec.items():
+            value = info_dict.get(key)
+            tensordict.set(key, spec.zero() if value is None else torch.as_tensor(value, dtype=spec.dtype))
+        return tensordict
+
+    @property
+    def info_spec(self) -> Composite:
+        return self._spec
+
+
+def torchrl_env(source: GymSource) -> EnvBase:
+    """The user's env as the agents see it: a TorchRL env with a flat float32 ``"observation"`` (the chosen
+    key of a dict observation), the info entries ``source.info_keys`` in its data, and its own keys."""
+    env = gymnasium_env(source)
+    if isinstance(env, gymnasium.Env):
+        env = GymWrapper(env)
+        if source.info_keys:
+            env.set_info_dict_reader(InfoEntries(source.info_keys))
+    if not isinstance(env, EnvBase):
+        raise ValueError(
+            f"{source.name}: the factory returned {type(env).__name__}, not a gymnasium or TorchRL env."
+        )
+    return TransformedEnv(env, Compose(*_observation_transforms(env, source.observation_key)))
+
+
+def _observation_transforms(env: EnvBase, key: str | None) -> list:
+    """The transforms that make ``env``'s observation one flat float32 vector under ``"observation"``."""
+    spec = env.observation_spec
+    transforms = []
+    if key is not None:
+        if key not in spec.keys():
+            raise ValueError(f"--observation-key {key}: the observation has the keys {sorted(spec.keys())}.")
+        others = [k for k in spec.keys() if k != key]
+        if key != "observation":
+            transforms.append(RenameTransform(in_keys=[key], out_keys=["observation"]))
+        if others:
+            transforms.append(ExcludeTransform(*others))
+        leaf = spec[key]
+    elif "observation" in spec.keys():
+        leaf = spec["observation"]
+    else:
+        raise ValueError(
+            f"the observation is a dict of {sorted(spec.keys())}: choose the entry the agents see with "
+            "--observation-key KEY."
+        )
+    shape, dtype = leaf.shape, leaf.dtype
+    if dtype != torch.float32:
+        transforms.append(DTypeCastTransform(dtype, torch.float32, in_keys=["observation"]))
+    if len(shape) == 0:
+        transforms.append(UnsqueezeTransform(-1, in_keys=["observation"]))
+    elif len(shape) > 1:
+        transforms.append(FlattenObservation(-len(shape), -1, in_keys=["observation"]))
+    return transforms
+
+
+@dataclass(frozen=True)
+class EnvFacts:
+    """What the comparison needs to know of the env, read once before any run starts."""
+
+    discrete: bool
+    gymnasium: bool  # a gymnasium env (SB3 can run it), not a TorchRL one
+    state_scale: tuple[float, ...] | None
+    scale_source: str
+    reward_threshold: float | None
+
+
+def inspect_env(source: GymSource, failure: Failure, state_scale: Sequence[str]) -> EnvFacts:
+    """Builds the env once and checks it: its action space, its observation (key, bounds), and that the
+    failure's info entry is written (on a random rollout of up to :data:`CHECK_STEPS` steps)."""
+    raw = gymnasium_env(source)
+    try:
+        env = torchrl_env(source)
+        action_spec = env.action_spec
+        discrete = action_spec.domain == "discrete"
+        if discrete and action_spec.shape[-1:] == ():
+            raise ValueError(
+                f"{source.name}: discrete actions of shape {tuple(action_spec.shape)} are not supported."
+            )
+        if failure.info_key is not None:
+            _check_info_key(raw, env, failure)
+        scale, how = _state_scale(raw, source.observation_key, state_scale, env)
+        threshold = getattr(getattr(raw, "spec", None), "reward_threshold", None)
+        env.close()
+    finally:
+        if isinstance(raw, gymnasium.Env):
+            raw.close()
+    return EnvFacts(discrete, isinstance(raw, gymnasium.Env), scale, how, threshold)
+
+
+def _check_info_key(raw, env: EnvBase, failure: Failure) -> None:
+    key = failure.info_key
+    if isinstance(raw, gymnasium.Env):
+        seen: set[str] = set()
+        _, info = raw.reset(seed=0)
+        seen |= set(info)
+        for _ in range(CHECK_STEPS):
+            _, _, terminated, truncated, info = raw.step(raw.action_space.sample())
+            seen |= set(info)
+            if key in seen:
+                return
+            if terminated or truncated:
+                _, info = raw.reset()
+        raise ValueError(
+            f"--failure {failure}: the env never wrote info[{key!r}] in {CHECK_STEPS} random steps "
+            f"(its info keys: {sorted(seen)})."
+        )
+    data = env.rollout(CHECK_STEPS // 10, break_when_any_done=False)
+    if key not in data["next"].keys():
+        raise ValueError(
+            f"--failure {failure}: the env's data has no {key!r} (its keys: {sorted(data['next'].keys())})."
+        )
+
+
+def _state_scale(raw, key: str | None, given: Sequence[str], env: EnvBase) -> tuple[tuple | None, str]:
+    """The DMM's state scale and how it was chosen: given numbers, ``none``, or ``auto`` (half the
+    observation space's range where every bound is finite)."""
+    dim = int(np.prod(env.observation_spec["observation"].shape))
+    if list(given) == ["none"]:
+        return None, "none (raw state, as asked)"
+    if list(given) != ["auto"]:
+        try:
+            values = tuple(float(v) for v in given)
+        except ValueError:
+            raise ValueError(f"--state-scale {' '.join(given)}: give numbers, 'auto' or 'none'.") from None
+        if len(values) not in (1, dim) or not all(math.isfinite(v) and v > 0 for v in values):
+            raise ValueError(f"--state-scale: give 1 or {dim} finite numbers > 0, got {list(given)}.")
+        return (values * dim if len(values) == 1 else values), "given"
+    space = getattr(raw, "observation_space", None)
+    if isinstance(space, gymnasium.spaces.Dict) and key is not None:
+        space = space[key]
+    if isinstance(space, gymnasium.spaces.Box):
+        low, high = space.low.astype(float).ravel(), space.high.astype(float).ravel()
+        if np.isfinite(low).all() and np.isfinite(high).all():
+            half = np.where(high > low, (high - low) / 2, 1.0)
+            return tuple(float(x) for x in half), "half the observation space's range"
+    return None, "none (the observation space's bounds are not all finite: raw state)"
+
+
+def dqn_agents(source: GymSource, failure: Failure, dmm: DMMConfig) -> dict[str, Agent]:
+    """The discrete-action agents: DQN, SB3's DQN on the same gymnasium env, the bounded DMM penalty and
+    failure-aware exploration."""
+    peer = Peer(
+        functools.partial(
+            train_sb3, gym_env=functools.partial(gymnasium_env, source), step_failure=failure.of_step
+        )
+    )
+    return {
+        "dqn": None,
+        "sb3": peer,
+        "dmm": dmm,
+        "dmm-explore": dataclasses.replace(dmm, lam=0.0, explore_beta=5.0),
+    }
+
+
+def sac_agents(dmm: DMMConfig) -> dict[str, Agent]:
+    """The continuous-action agents: SAC and SAC with the bounded DMM penalty."""
+    return {"sac": None, "sac-dmm": dmm}
+
+
+def with_settings(base: RunConfig, assignments: Sequence[str]) -> RunConfig:
+    """``base`` with ``--set NAME=VALUE`` applied (Python literals; the config checks the values)."""
+    names = {f.name for f in dataclasses.fields(base)}
+    changes = {}
+    for item in assignments:
+        name, sep, text = item.partition("=")
+        if not sep or name not in names:
+            raise ValueError(
+                f"--set {item}: give NAME=VALUE with NAME a field of {type(base).__name__} "
+                f"({', '.join(sorted(n for n in names if n not in ('dmm', 'failure', 'name')))})."
+            )
+        try:
+            changes[name] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            changes[name] = text  # a string field (e.g. loss_function=l2)
+    return dataclasses.replace(base, **changes)
+
+
+def add_env_options(parser) -> None:
+    """The options that say which env it is and what a failure is."""
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument("--env-id", help="a registered gymnasium id")
+    where.add_argument("--env-factory", metavar="MODULE:FUNCTION", help="returns a gymnasium or TorchRL env")
+    parser.add_argument(
+        "--import",
+        dest="imports",
+        nargs="+",
+        default=[],
+        metavar="MODULE",
+        help="modules to import first (plugins that register their ids, e.g. highway_env)",
+    )
+    parser.add_argument(
+        "--failure", default="terminated", help="terminated (default), info:KEY, 'reward<X' or 'cost>X'"
+    )
+    parser.add_argument(
+        "--target", type=float, help="the solve threshold (default: the spec's reward_threshold)"
+    )
+    parser.add_argument("--observation-key", help="the entry of a dict observation the agents see")
+    parser.add_argument(
+        "--state-scale",
+        nargs="+",
+        default=["auto"],
+        metavar="X",
+        help="the DMM's state scale: numbers, 'auto' (default) or 'none'",
+    )
+    parser.add_argument(
+        "--set",
+        dest="settings",
+        nargs="+",
+        default=[],
+        metavar="NAME=VALUE",
+        help="change a field of the agents' config (DQNConfig or SACConfig)",
+    )
+
+
+AGENT_NAMES = ("dqn", "sb3", "dmm", "dmm-explore", "sac", "sac-dmm")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = task_parser(__doc__, AGENT_NAMES, frames=50_000, out="results/gym", task="gym")
+    parser.set_defaults(agent=None)
+    add_env_options(parser)
+    args = parse_options(parser, argv)
+    failure = Failure.parse(args.failure)
+    source = GymSource(
+        env_id=args.env_id,
+        factory=args.env_factory,
+        imports=tuple(args.imports),
+        observation_key=args.observation_key,
+        info_keys=(failure.info_key,) if failure.info_key else (),
+    )
+    facts = inspect_env(source, failure, args.state_scale)
+    dmm = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=facts.state_scale)
+    if facts.discrete:
+        agents, base, train = dqn_agents(source, failure, dmm), dqn.DQNConfig(), dqn.train
+    else:
+        agents, base, train = sac_agents(dmm), sac.SACConfig(), sac.train
+    chosen = args.agent or (["dqn", "dmm"] if facts.discrete else ["sac", "sac-dmm"])
+    unknown = [a for a in chosen if a not in agents]
+    if unknown:
+        kind = "discrete" if facts.discrete else "continuous"
+        parser.error(
+            f"agents {unknown} do not fit {source.name}'s {kind} actions; its agents: {list(agents)}"
+        )
+    if "sb3" in chosen and not facts.gymnasium:
+        parser.error("agent sb3 needs a gymnasium env; the factory returns a TorchRL env")
+    args.agent = chosen
+    target = args.target if args.target is not None else facts.reward_threshold
+    base = dataclasses.replace(
+        with_settings(base, args.settings), env_id=source.name, failure=failure.predicate()
+    )
+    base = base_config(base, args, target)
+    title = f"{source.name}, failure {failure}, state scale {facts.scale_source}"
+    print(title)
+    env_factory = functools.partial(torchrl_env, source)
+    compare("gym", title, base, agents, args, target, env_factory, env_factory, train=train)
+
+
+register(Task("gym", None, main))
+
+if __name__ == "__main__":
+    main()
