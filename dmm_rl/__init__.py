@@ -3,12 +3,24 @@
 Importing the package registers the gymnasium ids ``dmm_rl/Shower-v0`` and ``dmm_rl/PegInsertion-v0`` (their
 entry points are strings into :mod:`dmm_rl.envs`, which the repository keeps in its top-level ``envs/``
 folder) and nothing heavier: the library's names below load torch and torchrl on first use, so that
-``import dmm_rl.stats`` (numpy) or the command line's help stay quick.
+``import dmm_rl.comparison.stats`` (numpy) or the command line's help stay quick.
+
+The layout shows the layers. The library a TorchRL user composes: :mod:`dmm_rl.memory`,
+:mod:`dmm_rl.kernels`, :mod:`dmm_rl.transforms`, :mod:`dmm_rl.exploration`, :mod:`dmm_rl.failure_log` and
+:mod:`dmm_rl.envs`. The harness that runs the experiments on it: :mod:`dmm_rl.runs` (the run layer),
+:mod:`dmm_rl.agents` (DQN, SAC, the safety critic, SB3's DQN), :mod:`dmm_rl.comparison` (runs over seeds,
+statistics, reports), :mod:`dmm_rl.experiments` (the tasks) and the commands (:mod:`dmm_rl.cli`,
+:mod:`dmm_rl.compare`). The harness's modules lived at the top level before 0.2 (``dmm_rl.dqn``, ...): those
+names still import, with a ``DeprecationWarning`` naming the new one.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.util
+import sys
+import warnings
 
 from dmm_rl import envs as _envs  # noqa: F401  (registers the gymnasium ids)
 
@@ -35,3 +47,34 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted({*globals(), *_NAMES})
+
+
+# -- the harness's modules before 0.2: old name -> where it lives now --------------------------------------
+_MOVED = {
+    **{f"dmm_rl.{m}": f"dmm_rl.agents.{m}" for m in ("dqn", "sac", "safety", "sb3_peer", "dmm")},
+    **{
+        f"dmm_rl.{m}": f"dmm_rl.runs.{m}" for m in ("config", "run", "training", "checkpoint", "checkpointer")
+    },
+    "dmm_rl.async_collection": "dmm_rl.runs.async_collection",
+    **{f"dmm_rl.{m}": f"dmm_rl.comparison.{m}" for m in ("runner", "report", "evidence", "stats")},
+}
+
+
+class _MovedModule(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Imports an old module name as the module it moved to (the same module object), with a warning."""
+
+    def find_spec(self, name, path=None, target=None):
+        return importlib.util.spec_from_loader(name, self) if name in _MOVED else None
+
+    def create_module(self, spec):
+        warnings.warn(f"{spec.name} moved to {_MOVED[spec.name]}", DeprecationWarning, stacklevel=2)
+        module = importlib.import_module(_MOVED[spec.name])
+        spec.loader_state = module.__spec__
+        return module
+
+    def exec_module(self, module) -> None:
+        module.__spec__ = module.__spec__.loader_state  # its own spec again, not the alias's
+
+
+if not any(isinstance(finder, _MovedModule) for finder in sys.meta_path):
+    sys.meta_path.append(_MovedModule())

@@ -15,9 +15,9 @@ import sys
 from collections.abc import Sequence
 
 from dmm_rl import experiments
+from dmm_rl.comparison.runner import RunError
 from dmm_rl.failure_log import load_failures, write_csv
 from dmm_rl.memory import FailureMemory
-from dmm_rl.runner import RunError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,8 +1,8 @@
 """``python -m dmm_rl.compare RESULTS.json [MORE.json ...]``: the tables and figures again from saved runs.
 
 Several files are merged into one comparison (agents run as separate commands). Running a comparison is
-``dmm-rl compare TASK`` (:mod:`dmm_rl.experiments`); the pieces live in :mod:`dmm_rl.runner` (runs) and
-:mod:`dmm_rl.report` (tables, files, figures), whose main names are importable from here too.
+``dmm-rl compare TASK`` (:mod:`dmm_rl.experiments`); the pieces live in :mod:`dmm_rl.comparison.runner` (runs)
+and :mod:`dmm_rl.comparison.report` (tables, files, figures), whose main names are importable from here too.
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dmm_rl import experiments
-from dmm_rl.evidence import Protocol
-from dmm_rl.report import (
+from dmm_rl.comparison.evidence import Protocol
+from dmm_rl.comparison.report import (
     format_table,
     load_results,
     merge_results,
@@ -21,7 +21,7 @@ from dmm_rl.report import (
     summary_rows,
     write_outputs,
 )
-from dmm_rl.runner import Peer, RunError, run_comparison, run_one, sweep_agents
+from dmm_rl.comparison.runner import Peer, RunError, run_comparison, run_one, sweep_agents
 
 __all__ = [
     "Peer",

@@ -357,7 +357,7 @@ class ShowerEnv(EnvBase):
             self._generator.manual_seed(int(seed))
 
     def env_state(self) -> dict[str, torch.Tensor]:
-        """The simulator's state (temperatures, step counts, RNG) for checkpoints (dmm_rl.checkpoint)."""
+        """The simulator's state (temperatures, step counts, RNG) for checkpoints (dmm_rl.runs.checkpoint)."""
         return {
             "temperature": self._state.temperature.clone(),
             "steps": self._state.steps.clone(),

@@ -31,9 +31,9 @@ import torch
 from torchrl.envs import EnvBase, GymEnv, RewardSum, TransformedEnv
 
 from dmm_rl import atomic
+from dmm_rl.agents.dqn import DQN, DQNConfig, compile_loss, make_trainer
+from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
-from dmm_rl.dqn import DQN, DQNConfig, compile_loss, make_trainer
-from dmm_rl.sb3_peer import sb3_kwargs
 
 STEPS, UPDATES = 256, 128  # one training block
 
@@ -80,8 +80,8 @@ def collector_frame(agent: DQN) -> Callable[[], object]:
 
 
 def dqnloss_update(agent: DQN, fused: bool = False, compiled: bool = False) -> Callable[[], object]:
-    """dmm_rl's gradient step as :meth:`dmm_rl.dqn.DQN.learn` runs it: minibatches split from one sampled
-    block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``.
+    """dmm_rl's gradient step as :meth:`dmm_rl.agents.dqn.DQN.learn` runs it: minibatches split from one
+    sampled block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``.
     ``fused``: the same with torch's fused Adam kernel (faster, not bit-identical, so not the default);
     ``compiled``: with the compiled loss of ``DQNConfig(compile=True)`` (compiled before the timing)."""
     c, loss, optim = agent.config, agent.loss, agent.optim

@@ -28,10 +28,10 @@ from pathlib import Path
 import torch
 
 from dmm_rl import FailureMemory, atomic
+from dmm_rl.agents.dqn import DQNConfig, train
+from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
-from dmm_rl.dqn import DQNConfig, train
 from dmm_rl.experiments.cartpole import AGENTS
-from dmm_rl.sb3_peer import sb3_kwargs
 
 
 def prefilled_memory(n: int, path: Path) -> str:
@@ -63,7 +63,8 @@ def dmm_rl_run(config: DQNConfig, make_env=None) -> float:
 
 
 def sb3_run(config: DQNConfig) -> float:
-    """SB3's DQN with the same settings (:func:`dmm_rl.sb3_peer.sb3_kwargs`), timed around ``learn``."""
+    """SB3's DQN with the same settings (:func:`dmm_rl.agents.sb3_peer.sb3_kwargs`), timed around
+    ``learn``."""
     from stable_baselines3 import DQN
 
     model = DQN("MlpPolicy", config.env_id, **sb3_kwargs(config))

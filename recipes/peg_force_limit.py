@@ -11,8 +11,8 @@ import argparse
 from pathlib import Path
 
 from dmm_rl import atomic
+from dmm_rl.comparison.report import format_table, read_results
 from dmm_rl.experiments.peg_insertion import violation_rows
-from dmm_rl.report import format_table, read_results
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("results", nargs="+", help="results.json(.gz) files of peg --force-limit comparisons")

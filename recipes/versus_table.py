@@ -28,9 +28,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dmm_rl import atomic, experiments, stats
-from dmm_rl.evidence import LOWER_IS_BETTER, Protocol, interval, run_measures
-from dmm_rl.report import format_table, read_results
+from dmm_rl import atomic, experiments
+from dmm_rl.comparison import stats
+from dmm_rl.comparison.evidence import LOWER_IS_BETTER, Protocol, interval, run_measures
+from dmm_rl.comparison.report import format_table, read_results
 
 MEASURES = ("steps_to_solve", "auc", "failures")
 

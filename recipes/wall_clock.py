@@ -18,9 +18,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dmm_rl import atomic, stats
-from dmm_rl.evidence import interval
-from dmm_rl.report import format_table, read_results
+from dmm_rl import atomic
+from dmm_rl.comparison import stats
+from dmm_rl.comparison.evidence import interval
+from dmm_rl.comparison.report import format_table, read_results
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -23,7 +23,7 @@ BOUNDED = {"sigma": 0.3, "lam": 0.5, "aggregate": "max", "state_scale": (2.4, 3.
 
 def record(agent: str) -> dict:
     """The run of ``agent`` ("dqn" or the bounded "dmm"): CartPole seed 0, 6,000 frames, no stop."""
-    from dmm_rl.dqn import DMMConfig, DQNConfig, train
+    from dmm_rl.agents.dqn import DMMConfig, DQNConfig, train
 
     config = DQNConfig(
         env_id="CartPole-v1",

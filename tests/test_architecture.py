@@ -9,18 +9,20 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dmm_rl"
-# Lower layers never import higher ones: the penalty core, the memory, the transforms, the run layer, the
-# algorithm, runs and their reports, the tasks, the commands.
+# Lower layers never import higher ones. The library a TorchRL user imports: the penalty core, the memory,
+# the transforms (and exploration, failure logs). The harness: the run layer, the agents, comparisons, the
+# tasks, the commands. Each subpackage is one layer, so the folders show the layers.
 LAYERS = [
-    ["validation", "atomic", "greedy", "stats", "kernels", "shared"],
+    ["validation", "atomic", "greedy", "kernels", "shared"],
     ["memory"],
     ["transforms", "exploration", "failure_log"],
-    ["config", "checkpoint", "async_collection", "training", "checkpointer", "run", "dmm"],
-    ["dqn", "sac", "safety"],
-    ["sb3_peer", "runner", "evidence", "report"],
+    ["runs"],
+    ["agents"],
+    ["comparison"],
     ["experiments"],
     ["compare", "cli"],
 ]
+LIBRARY = {name for names in LAYERS[:3] for name in names}
 
 
 def module_name(path: Path) -> str:
@@ -74,6 +76,13 @@ def test_no_module_imports_a_higher_layer():
         if dep != "dmm_rl" and layer(dep) > layer(name)
     ]
     assert not upward, upward
+
+
+def test_the_library_needs_nothing_of_the_harness():
+    """What a TorchRL user imports (the first three layers) imports nothing of the harness."""
+    graph = imports()
+    library = [m for m in graph if m.split(".")[1:2] and m.split(".")[1] in LIBRARY]
+    assert library and not [(m, d) for m in library for d in graph[m] if layer(d) >= 3]
 
 
 @pytest.mark.parametrize(

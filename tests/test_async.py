@@ -13,11 +13,11 @@ from test_pipelines import PENDULUM_DMM, TINY_SAC  # the same tiny SAC run, here
 from torchrl.envs import GymEnv
 
 from dmm_rl import FailureMemory
-from dmm_rl.async_collection import AsyncCollection, CollectionError, new_failures
-from dmm_rl.dqn import DQN, DMMConfig, DQNConfig, train
+from dmm_rl.agents.dqn import DQN, DMMConfig, DQNConfig, train
+from dmm_rl.agents.sac import train as train_sac
 from dmm_rl.experiments.recipe import base_config, task_parser
-from dmm_rl.run import gym_env
-from dmm_rl.sac import train as train_sac
+from dmm_rl.runs.async_collection import AsyncCollection, CollectionError, new_failures
+from dmm_rl.runs.run import gym_env
 
 pytestmark = pytest.mark.slow  # a collection worker process per run
 

@@ -20,12 +20,13 @@ from tensordict import TensorDict
 from torchrl.data import Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase, StepCounter, TransformedEnv
 
-from dmm_rl import FailureMemory, checkpoint
-from dmm_rl.checkpoint import CheckpointError
-from dmm_rl.dqn import DMMConfig, DQNConfig, make_trainer, train
+from dmm_rl import FailureMemory
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig, make_trainer, train
+from dmm_rl.comparison.runner import run_comparison
 from dmm_rl.experiments.recipe import checkpoint_options
-from dmm_rl.runner import run_comparison
-from dmm_rl.training import Trainer
+from dmm_rl.runs import checkpoint
+from dmm_rl.runs.checkpoint import CheckpointError
+from dmm_rl.runs.training import Trainer
 
 DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0))
 SHORT = DQNConfig(
@@ -376,7 +377,7 @@ class RandomWalk(EnvBase):
 
 
 class RandomWalkWithState(RandomWalk):
-    """The same env with the optional pair of methods that dmm_rl.checkpoint uses."""
+    """The same env with the optional pair of methods that dmm_rl.runs.checkpoint uses."""
 
     def env_state(self) -> dict:
         return {"position": self._position.clone(), "generator": self._generator.get_state()}

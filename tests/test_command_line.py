@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from dmm_rl import cli, compare, report
-from dmm_rl.training import TrainResult
+from dmm_rl import cli, compare
+from dmm_rl.comparison import report
+from dmm_rl.runs.training import TrainResult
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 

@@ -6,10 +6,10 @@ import math
 import pytest
 import torch
 
-from dmm_rl.dqn import DMMConfig, DQNConfig, train
-from dmm_rl.evidence import Protocol
-from dmm_rl.report import load_results, summary_rows, write_outputs
-from dmm_rl.runner import run_comparison
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig, train
+from dmm_rl.comparison.evidence import Protocol
+from dmm_rl.comparison.report import load_results, summary_rows, write_outputs
+from dmm_rl.comparison.runner import run_comparison
 
 SHORT = DQNConfig(
     max_frames=2048,
@@ -110,7 +110,7 @@ def test_warm_started_memory(tmp_path):
 
 
 def test_target_network_is_copied_every_target_update_every_steps():
-    from dmm_rl.dqn import make_trainer
+    from dmm_rl.agents.dqn import make_trainer
 
     trainer = make_trainer(dataclasses.replace(SHORT, target_update_every=3))
     try:

@@ -8,8 +8,8 @@ import dataclasses
 import pytest
 import torch
 
-from dmm_rl.dqn import DQN, DQNConfig
-from dmm_rl.run import gym_env
+from dmm_rl.agents.dqn import DQN, DQNConfig
+from dmm_rl.runs.run import gym_env
 
 pytestmark = pytest.mark.slow  # training runs (and torch.compile)
 

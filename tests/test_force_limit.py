@@ -15,7 +15,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 
 from dmm_rl import DMMReward, FailureMemory, FailureRecorder, cli
-from dmm_rl.dqn import evaluate
+from dmm_rl.agents.dqn import evaluate
 from dmm_rl.envs.peg_insertion import (
     ACTION_NAMES,
     GUARDED_ACTION_NAMES,

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from dmm_rl import cli
-from dmm_rl.dqn import DQNConfig
+from dmm_rl.agents.dqn import DQNConfig
 from dmm_rl.experiments.gym import Failure, GymSource, inspect_env, torchrl_env, with_settings
 from dmm_rl.transforms import failure_mask
 

@@ -62,9 +62,24 @@ def test_every_package_folder_is_installed():
 
 
 def test_importing_the_package_loads_no_torch():
-    code = (
-        "import sys, dmm_rl, dmm_rl.stats; print(sorted(m for m in ('torch', 'torchrl') if m in sys.modules))"
-    )
+    heavy = "('torch', 'torchrl')"
+    code = f"import sys, dmm_rl, dmm_rl.comparison.stats; print([m for m in {heavy} if m in sys.modules])"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+def test_the_harness_modules_old_names_still_import_with_a_warning():
+    code = (
+        "import warnings; warnings.simplefilter('error', DeprecationWarning)\n"
+        "try:\n    import dmm_rl.dqn\nexcept DeprecationWarning as w:\n    print(w)\n"
+        "warnings.simplefilter('ignore')\n"
+        "from dmm_rl.dqn import DQNConfig; from dmm_rl.agents import dqn; import dmm_rl.stats as s\n"
+        "print(DQNConfig is dqn.DQNConfig, s.__name__, s.__spec__.name)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split("\n")[:2] == [
+        "dmm_rl.dqn moved to dmm_rl.agents.dqn",
+        "True dmm_rl.comparison.stats dmm_rl.comparison.stats",
+    ]

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 import dmm_rl  # noqa: F401  (registers the gymnasium ids)
-from dmm_rl.dqn import DMMConfig, DQNConfig, TrainResult, train
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig, TrainResult, train
 from dmm_rl.envs.peg_insertion import (
     ACTION_NAMES,
     PegInsertionEnv,

@@ -290,7 +290,7 @@ def test_bad_actions_raise_clear_errors(dm_env):
 
 
 def test_env_state_round_trip_continues_identically():
-    """A checkpointed env (dmm_rl.checkpoint uses env_state) continues exactly as the original."""
+    """A checkpointed env (dmm_rl.runs.checkpoint uses env_state) continues exactly as the original."""
     env = PegInsertionEnv()
     env.set_seed(0)
     td = env.reset()

@@ -14,7 +14,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from dmm_rl.dqn import TrainResult, evaluate
+from dmm_rl.agents.dqn import TrainResult, evaluate
 
 pytestmark = pytest.mark.slow  # MuJoCo training runs
 

@@ -15,12 +15,12 @@ from torchrl.modules import MLP, TanhModule, ValueOperator
 from torchrl.objectives import TD3Loss
 
 from dmm_rl import DMMReward, FailureMemory, FailureRecorder
-from dmm_rl.config import DMMConfig
-from dmm_rl.dqn import DQNConfig
-from dmm_rl.dqn import train as train_dqn
-from dmm_rl.run import gym_env
-from dmm_rl.sac import SACConfig, make_actor
-from dmm_rl.sac import train as train_sac
+from dmm_rl.agents.dqn import DQNConfig
+from dmm_rl.agents.dqn import train as train_dqn
+from dmm_rl.agents.sac import SACConfig, make_actor
+from dmm_rl.agents.sac import train as train_sac
+from dmm_rl.runs.config import DMMConfig
+from dmm_rl.runs.run import gym_env
 
 TINY_SAC = SACConfig(
     max_frames=300,

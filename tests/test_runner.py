@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from dmm_rl import compare, report, runner
+from dmm_rl import compare
+from dmm_rl.agents.dqn import DQNConfig, TrainResult
 from dmm_rl.cli import main
-from dmm_rl.dqn import DQNConfig, TrainResult
-from dmm_rl.evidence import Protocol, evidence_rows, run_measures
+from dmm_rl.comparison import report, runner
+from dmm_rl.comparison.evidence import Protocol, evidence_rows, run_measures
 
 FILES = ("runs.csv", "summary.md", "results.json", "curves.png", "evidence.md", "evidence.png")
 

@@ -1,4 +1,4 @@
-"""The learned safety critic (dmm_rl.safety): the filter, the safe exploration, the risk's TD view, its
+"""The learned safety critic (dmm_rl.agents.safety): the filter, the safe exploration, the risk's TD view, its
 pretraining on a failure log, and a short run on the peg task's force limit."""
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ from tensordict import TensorDict
 from torchrl.data import OneHot
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from dmm_rl import FailureMemory, safety
+from dmm_rl import FailureMemory
+from dmm_rl.agents import safety
 from dmm_rl.envs.peg_insertion import PegInsertionEnv, force_above
 from dmm_rl.experiments import peg_insertion as recipe
 

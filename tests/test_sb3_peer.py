@@ -7,8 +7,8 @@ import sys
 import pytest
 
 from dmm_rl import sb3_peer  # imports without stable-baselines3: it is imported on first use
-from dmm_rl.dqn import DMMConfig, DQNConfig, train
-from dmm_rl.sb3_peer import sb3_kwargs, train_sb3
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig, train
+from dmm_rl.agents.sb3_peer import sb3_kwargs, train_sb3
 
 pytest.importorskip("stable_baselines3")
 

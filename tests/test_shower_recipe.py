@@ -14,7 +14,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-from dmm_rl.dqn import evaluate
+from dmm_rl.agents.dqn import evaluate
 from dmm_rl.envs.shower import ShowerParams
 
 

@@ -1,4 +1,4 @@
-"""dmm_rl.stats against hand-computed values: IQM, (stratified) bootstrap intervals, probability of
+"""dmm_rl.comparison.stats against hand-computed values: IQM, (stratified) bootstrap intervals, probability of
 improvement, censored steps-to-solve, area under the curve, failure counts; bad input rejected."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dmm_rl.stats import (
+from dmm_rl.comparison.stats import (
     area_under_curve,
     bootstrap_ci,
     counts_on_grid,

@@ -10,11 +10,11 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import OneHot
 
-import dmm_rl.dqn as dqn
-from dmm_rl.dqn import DQNConfig
+import dmm_rl.agents.dqn as dqn
+from dmm_rl.agents.dqn import DQNConfig
+from dmm_rl.comparison.runner import run_comparison
 from dmm_rl.experiments import cartpole, peg_insertion, shower
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
-from dmm_rl.runner import run_comparison
 
 pytestmark = pytest.mark.slow  # a training run of every agent of every task
 

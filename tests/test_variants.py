@@ -12,7 +12,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from torchrl.modules import EGreedyModule
 
 from dmm_rl import DMMReward, FailureMemory
-from dmm_rl.dqn import DMMConfig, DQNConfig, make_trainer
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig, make_trainer
 from dmm_rl.exploration import FailureAwareEGreedy
 
 EYE = torch.eye(2)

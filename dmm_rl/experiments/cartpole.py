@@ -7,9 +7,9 @@ Prints a table (frames to solve, final 10-episode greedy test mean and max) and 
 summary.md, results.json and curves.png under results/cartpole/. A run stops at its first greedy
 evaluation (5 episodes every 2000 frames) with a mean >= 475; ``--no-stop`` trains every frame and reads
 the same from the evaluations (so "stays solved" and the area under the curve can be measured); the
-evidence (IQM and 95% CIs over seeds, the probability of improvement over DQN: :mod:`dmm_rl.evidence`) goes
-to evidence.md and evidence.png. A failure is an episode that ends before 500 steps. With
-``--checkpoint-every N`` each run saves a checkpoint every N frames in
+evidence (IQM and 95% CIs over seeds, the probability of improvement over DQN:
+:mod:`dmm_rl.comparison.evidence`) goes to evidence.md and evidence.png. A failure is an episode that ends
+before 500 steps. With ``--checkpoint-every N`` each run saves a checkpoint every N frames in
 results/cartpole/checkpoints/<agent>_seed<seed>; a killed comparison goes on, to the same result, when the
 same command is run again with ``--resume results/cartpole/checkpoints``. ``--save-memory DIR`` keeps each
 DQN-DMM run's final failure memory (``DONOR`` was made so, from seed 100).
@@ -21,11 +21,11 @@ import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
-from dmm_rl.dqn import DMMConfig, DQNConfig
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig
+from dmm_rl.agents.sb3_peer import train_sb3
+from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
-from dmm_rl.runner import Agent, Peer
-from dmm_rl.sb3_peer import train_sb3
 
 # The state divided by CartPole's failure bounds (x: 2.4, theta: 0.21 rad) and typical velocities, so that
 # sigma is in units of "distance to failure" and no dimension dominates the distance.

@@ -18,10 +18,10 @@ its bounds are finite, else the raw state; the run's title says which).
 A discrete action space gets the DQN agents (``dqn``, ``sb3``, ``dmm``: the bounded penalty, max, sigma 0.3,
 lam 0.5, which is trap-free only where every step's reward exceeds lam; ``dmm-explore``: failure-aware
 exploration), a continuous one the SAC agents (``sac``, ``sac-dmm``). The defaults are the
-:class:`~dmm_rl.dqn.DQNConfig` / :class:`~dmm_rl.sac.SACConfig` ones (SB3 rl-zoo's CartPole DQN; SAC's usual);
-``--set NAME=VALUE`` changes any of their fields (``--set lr=5e-4 gamma=0.8 hidden=(256,256)``). Bad input
-(an unknown id, with the close matches; a plugin that does not import; an info key the env never writes, on a
-short random rollout; a threshold that is not a number) is refused before any run starts.
+:class:`~dmm_rl.agents.dqn.DQNConfig` / :class:`~dmm_rl.agents.sac.SACConfig` ones (SB3 rl-zoo's CartPole DQN;
+SAC's usual); ``--set NAME=VALUE`` changes any of their fields (``--set lr=5e-4 gamma=0.8 hidden=(256,256)``).
+Bad input (an unknown id, with the close matches; a plugin that does not import; an info key the env never
+writes, on a short random rollout; a threshold that is not a number) is refused before any run starts.
 """
 
 from __future__ import annotations
@@ -53,12 +53,12 @@ from torchrl.envs import (
 )
 from torchrl.envs.gym_like import BaseInfoDictReader
 
-from dmm_rl import dqn, sac
-from dmm_rl.config import DMMConfig, RunConfig
+from dmm_rl.agents import dqn, sac
+from dmm_rl.agents.sb3_peer import train_sb3
+from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
-from dmm_rl.runner import Agent, Peer
-from dmm_rl.sb3_peer import train_sb3
+from dmm_rl.runs.config import DMMConfig, RunConfig
 from dmm_rl.transforms.predicates import (
     Predicate,
     cost_above,

@@ -26,11 +26,11 @@ import functools
 import importlib.util
 from collections.abc import Sequence
 
-from dmm_rl import dqn
-from dmm_rl.config import DMMConfig
+from dmm_rl.agents import dqn
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.gym import Failure, GymSource, dqn_agents, torchrl_env
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
+from dmm_rl.runs.config import DMMConfig
 
 SOURCE = GymSource(env_id="highway-fast-v0", imports=("highway_env",), info_keys=("crashed",))
 FAILURE = Failure("info", "crashed")

@@ -20,8 +20,8 @@ as the paper's loop stops at its threshold; ``--no-stop`` trains every frame. Be
 it prints, per run and per agent, the success rate and the mean score of the first 175 training episodes
 (the paper's Fig. 9) and of the last 175; writes runs.csv, summary.md (with the episode tables),
 results.json, curves.png (per env step), episodes.png (score and success rate per training episode, the
-paper's Figs. 9-10), evidence.md and evidence.png (IQM and 95% CIs over seeds: :mod:`dmm_rl.evidence`)
-under ``--out``.
+paper's Figs. 9-10), evidence.md and evidence.png (IQM and 95% CIs over seeds:
+:mod:`dmm_rl.comparison.evidence`) under ``--out``.
 
 The force-limit task (issue 17): ``--force-limit N --guarded-push [--safety-stop]``. A failure is then a
 push that ends above N newtons without inserting (:func:`dmm_rl.envs.peg_insertion.force_above`), which the
@@ -30,7 +30,7 @@ without pushing), so that the best policy meets no violation; ``--safety-stop`` 
 agents of this task add ``dqn-cost`` (the violating transition alone penalised by lam: Recovery RL's reward
 penalty), the warm starts (``dmm-warm``, ``dmm-explore-warm``: the memory imported from the CSV machine log
 ``FORCE_LOG``, see ``FORCE_DONOR``) and the learned safety critic (``safety-critic``, ``safety-critic-warm``,
-:mod:`dmm_rl.safety`). The episode tables' "blocked" columns (read from the scores) are left out there.
+:mod:`dmm_rl.agents.safety`). The episode tables' "blocked" columns (read from the scores) are left out there.
 """
 
 from __future__ import annotations
@@ -48,14 +48,16 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
-from dmm_rl import atomic, safety, stats
-from dmm_rl.dqn import DMMConfig, DQNConfig
+from dmm_rl import atomic
+from dmm_rl.agents import safety
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig
+from dmm_rl.comparison import stats
+from dmm_rl.comparison.report import format_table, moving_average
+from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt, force_above
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, run_title, task_parser
-from dmm_rl.report import format_table, moving_average
-from dmm_rl.runner import Agent, Peer
-from dmm_rl.training import TrainResult
+from dmm_rl.runs.training import TrainResult
 
 TASK = {"max_steps": 30, "success_reward": 1.0, "step_cost": 0.01, "start_angle_range_deg": 20.0}
 STARTS = [(hole, float(angle)) for hole in range(3) for angle in range(-20, 21, 2)]  # (hole index, degrees)

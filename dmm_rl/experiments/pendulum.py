@@ -5,9 +5,9 @@ InvertedDoublePendulum-v5 (a failure = the pole falls: a termination).
     dmm-rl compare double-pendulum --agents sac sac-dmm --num-seeds 5 --frames 30000 --no-stop
 
 The same runner, statistics and report as the DQN tasks (:mod:`dmm_rl.experiments.recipe`); the learner is
-TorchRL's ``SACLoss`` (:mod:`dmm_rl.sac`) with :class:`~dmm_rl.DMMReward` in the replay buffer, on the raw
-continuous action. Solved = a greedy evaluation mean at the env's reward threshold (1000: all 1000 steps up;
-9100 for the double pendulum, gymnasium's threshold). The DMM settings come from a short sweep (README).
+TorchRL's ``SACLoss`` (:mod:`dmm_rl.agents.sac`) with :class:`~dmm_rl.DMMReward` in the replay buffer, on the
+raw continuous action. Solved = a greedy evaluation mean at the env's reward threshold (1000: all 1000 steps
+up; 9100 for the double pendulum, gymnasium's threshold). The DMM settings come from a short sweep (README).
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from dmm_rl import sac
-from dmm_rl.config import DMMConfig
+from dmm_rl.agents import sac
+from dmm_rl.agents.sac import SACConfig
+from dmm_rl.comparison.runner import Agent
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
-from dmm_rl.runner import Agent
-from dmm_rl.sac import SACConfig
+from dmm_rl.runs.config import DMMConfig
 
 
 @dataclass(frozen=True)

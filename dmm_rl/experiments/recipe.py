@@ -8,13 +8,13 @@ import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from dmm_rl import dqn
-from dmm_rl.config import LOGGERS, RunConfig
-from dmm_rl.evidence import Protocol
-from dmm_rl.report import report
-from dmm_rl.run import EnvFactory
-from dmm_rl.runner import Agent, run_comparison, sweep_agents
-from dmm_rl.training import TrainResult
+from dmm_rl.agents import dqn
+from dmm_rl.comparison.evidence import Protocol
+from dmm_rl.comparison.report import report
+from dmm_rl.comparison.runner import Agent, run_comparison, sweep_agents
+from dmm_rl.runs.config import LOGGERS, RunConfig
+from dmm_rl.runs.run import EnvFactory
+from dmm_rl.runs.training import TrainResult
 
 
 def positive_int(text: str) -> int:
@@ -108,7 +108,8 @@ def seeds(args: argparse.Namespace) -> list[int]:
 
 
 def checkpoint_options(args: argparse.Namespace, out: str | Path) -> dict:
-    """:func:`~dmm_rl.runner.run_comparison`'s ``checkpoint_dir`` and ``resume`` from the options."""
+    """:func:`~dmm_rl.comparison.runner.run_comparison`'s ``checkpoint_dir`` and ``resume`` from the
+    options."""
     if args.resume is None and args.checkpoint_every is None:
         return {}
     return {

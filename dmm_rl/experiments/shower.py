@@ -13,8 +13,8 @@ trains every frame; the evidence reads both the first solve and the frames from 
 evaluation stays at the maximum.
 The Q-network sees (T - 38) / 3 (the starts span [-1, 1]); ``--raw-obs`` feeds T in degrees, the paper's
 state. Prints the tables; writes runs.csv, summary.md, results.json, curves.png, evidence.md and
-evidence.png (IQM and 95% CIs over seeds: :mod:`dmm_rl.evidence`) under ``--out``. A failure is a step
-that ends outside the band (reward -1).
+evidence.png (IQM and 95% CIs over seeds: :mod:`dmm_rl.comparison.evidence`) under ``--out``. A failure is a
+step that ends outside the band (reward -1).
 """
 
 from __future__ import annotations
@@ -30,11 +30,11 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
-from dmm_rl.dqn import DMMConfig, DQNConfig
+from dmm_rl.agents.dqn import DMMConfig, DQNConfig
+from dmm_rl.comparison.runner import Agent
 from dmm_rl.envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
-from dmm_rl.runner import Agent
 
 PARAMS = ShowerParams()  # the env's defaults: 60 actions, band 37..39, no noise, no termination
 STARTS = [PARAMS.start_temperature + d for d in range(-PARAMS.start_offset, PARAMS.start_offset + 1)]

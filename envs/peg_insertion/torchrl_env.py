@@ -125,7 +125,7 @@ class PegInsertionEnv(EnvBase):
 
     def env_state(self) -> dict[str, bytes]:
         """The whole simulation (MuJoCo data, task state and its RNG) as bytes, for checkpoints
-        (dmm_rl.checkpoint); a pickle of the dm_control Environment, exact and about 12 MB."""
+        (dmm_rl.runs.checkpoint); a pickle of the dm_control Environment, exact and about 12 MB."""
         return {"dm_env": pickle.dumps(self._env)}
 
     def load_env_state(self, state: dict[str, bytes]) -> None:

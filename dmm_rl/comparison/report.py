@@ -1,8 +1,8 @@
 """The report of a comparison: tables, files and figures from its runs, judged by their task's Protocol.
 
 Every table counts what the runs measured under one definition: frames to solve by
-:func:`dmm_rl.stats.steps_to_solve` at the protocol's threshold, failures as the run's failure predicate
-counted them (:attr:`TrainResult.failures`). ``results.json`` holds the runs whole, so that
+:func:`dmm_rl.comparison.stats.steps_to_solve` at the protocol's threshold, failures as the run's failure
+predicate counted them (:attr:`TrainResult.failures`). ``results.json`` holds the runs whole, so that
 ``python -m dmm_rl.compare`` judges them again without re-running.
 """
 
@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dmm_rl import atomic, stats
-from dmm_rl.evidence import Protocol, evidence_rows, measure_rows, plot_evidence
-from dmm_rl.training import TrainResult
+from dmm_rl import atomic
+from dmm_rl.comparison import stats
+from dmm_rl.comparison.evidence import Protocol, evidence_rows, measure_rows, plot_evidence
+from dmm_rl.runs.training import TrainResult
 
 
 def frames_to_solve(run: TrainResult, protocol: Protocol) -> int | None:

@@ -1,5 +1,5 @@
 """The evidence of a comparison: per-run measures, IQM with stratified-bootstrap CIs, the probability of
-improvement over the baseline, and the figures (:mod:`dmm_rl.stats` does the statistics).
+improvement over the baseline, and the figures (:mod:`dmm_rl.comparison.stats` does the statistics).
 
 A :class:`Protocol` says how a task's runs are judged: the solve threshold of the greedy evaluation and the
 budget of env steps (where unsolved runs are censored). Each run gives (:func:`run_measures`):
@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dmm_rl import atomic, stats
-from dmm_rl.training import TrainResult
+from dmm_rl import atomic
+from dmm_rl.comparison import stats
+from dmm_rl.runs.training import TrainResult
 
 MEASURES = (
     "steps_to_solve",

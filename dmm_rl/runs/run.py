@@ -1,7 +1,7 @@
 """A run of any algorithm, built and trained: seeding, both envs, the agent, its Trainer and Checkpointer.
 
-An algorithm module gives an agent class ``Agent(config, base_env)`` (:class:`dmm_rl.dqn.DQN`,
-:class:`dmm_rl.sac.SAC`); :func:`build` and :func:`train` do the rest the same way for all of them.
+An algorithm module gives an agent class ``Agent(config, base_env)`` (:class:`dmm_rl.agents.dqn.DQN`,
+:class:`dmm_rl.agents.sac.SAC`); :func:`build` and :func:`train` do the rest the same way for all of them.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from collections.abc import Callable
 import torch
 from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
 
-from dmm_rl import checkpoint
-from dmm_rl.async_collection import AsyncCollection
-from dmm_rl.checkpoint import CheckpointError
-from dmm_rl.checkpointer import Checkpointer, collection_state, load_collection_state
-from dmm_rl.config import RunConfig, fingerprint
-from dmm_rl.training import Trainer, TrainResult
+from dmm_rl.runs import checkpoint
+from dmm_rl.runs.async_collection import AsyncCollection
+from dmm_rl.runs.checkpoint import CheckpointError
+from dmm_rl.runs.checkpointer import Checkpointer, collection_state, load_collection_state
+from dmm_rl.runs.config import RunConfig, fingerprint
+from dmm_rl.runs.training import Trainer, TrainResult
 
 EnvFactory = Callable[[], EnvBase]
 
@@ -93,8 +93,8 @@ def build(
     make_eval_env: EnvFactory | None = None,
 ) -> Trainer:
     """A run of ``config``, built and seeded: torch's seed, both envs (training ``seed``, evaluation
-    ``seed + 10_000``), the agent and its :class:`~dmm_rl.training.Trainer`, with a
-    :class:`~dmm_rl.checkpointer.Checkpointer` at ``config.checkpoint_root``. Call ``close()`` when done.
+    ``seed + 10_000``), the agent and its :class:`~dmm_rl.runs.training.Trainer`, with a
+    :class:`~dmm_rl.runs.checkpointer.Checkpointer` at ``config.checkpoint_root``. Call ``close()`` when done.
 
     Args:
         agent_class: builds the agent from ``(config, base_env)``.

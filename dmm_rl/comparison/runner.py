@@ -1,7 +1,7 @@
 """Agents x seeds as independent runs: in this process, in a pool of worker processes, or as Ray tasks.
 
-An agent is its :class:`~dmm_rl.DMMConfig` (None for plain DQN), trained by :func:`dmm_rl.dqn.train`, or a
-:class:`Peer`: another library's trainer with the same settings and measurements (SB3's DQN). A run that
+An agent is its :class:`~dmm_rl.DMMConfig` (None for plain DQN), trained by :func:`dmm_rl.agents.dqn.train`,
+or a :class:`Peer`: another library's trainer with the same settings and measurements (SB3's DQN). A run that
 raises comes back as a :class:`RunError` naming its agent and seed; the others go on.
 """
 
@@ -19,16 +19,17 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from dmm_rl import checkpoint, dqn
-from dmm_rl.config import DMMConfig, RunConfig
-from dmm_rl.run import EnvFactory
-from dmm_rl.training import TrainResult
+from dmm_rl.agents import dqn
+from dmm_rl.runs import checkpoint
+from dmm_rl.runs.config import DMMConfig, RunConfig
+from dmm_rl.runs.run import EnvFactory
+from dmm_rl.runs.training import TrainResult
 
 
 @dataclass(frozen=True)
 class Peer:
     """An agent trained by ``train(config, make_env, make_eval_env, resume=None) -> TrainResult`` instead
-    of :func:`dmm_rl.dqn.train` (a module-level function, so that it pickles to worker processes)."""
+    of :func:`dmm_rl.agents.dqn.train` (a module-level function, so that it pickles to worker processes)."""
 
     train: Callable[..., TrainResult]
 
@@ -83,14 +84,14 @@ def run_comparison(
 ) -> list[TrainResult]:
     """Trains every agent (name -> :data:`Agent`) on every seed; results ordered by agent, then seed.
 
-    The env factories (see :func:`dmm_rl.dqn.make_trainer`) must pickle (module-level functions or
+    The env factories (see :func:`dmm_rl.agents.dqn.make_trainer`) must pickle (module-level functions or
     ``functools.partial``) when ``workers > 1``. With ``checkpoint_dir``, each run keeps its checkpoints
     (every ``base.checkpoint_every`` frames) in ``checkpoint_dir/<agent>_seed<seed>``; ``resume`` continues
     each from there. With ``memory_dir`` each DQN-DMM run saves its final memory there. A run that raises
     is left out with a warning naming it (all failing raises). ``backend="ray"`` runs every run as a Ray
     task of one CPU: on the cluster at ``ray_address``, or on a local Ray of ``workers`` CPUs. ``train``
-    trains the agents that are no :class:`Peer` (:func:`dmm_rl.dqn.train`; :func:`dmm_rl.sac.train` for a
-    ``SACConfig``).
+    trains the agents that are no :class:`Peer` (:func:`dmm_rl.agents.dqn.train`;
+    :func:`dmm_rl.agents.sac.train` for a ``SACConfig``).
     """
     if resume and (checkpoint_dir is None or not Path(checkpoint_dir).is_dir()):
         raise FileNotFoundError(

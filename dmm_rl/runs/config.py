@@ -3,7 +3,7 @@
 
 Fields made with :func:`option` only say how a run is watched and kept (logs, progress bar, checkpoints,
 its budget, which may be extended): they are left out of the fingerprint. An algorithm's config (e.g.
-:class:`dmm_rl.dqn.DQNConfig`) is a ``RunConfig`` with its own hyper-parameters added.
+:class:`dmm_rl.agents.dqn.DQNConfig`) is a ``RunConfig`` with its own hyper-parameters added.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Stable-Baselines3's DQN as a tuned peer: run by the same runner, on the same seeds, measured the same way.
 
-:func:`train_sb3` takes the :class:`~dmm_rl.dqn.DQNConfig` our DQN takes (its defaults are SB3 rl-zoo's tuned
-CartPole-v1 DQN), builds SB3's ``DQN("MlpPolicy", ...)`` with the same settings (:func:`sb3_kwargs`) and
-returns a :class:`~dmm_rl.dqn.TrainResult` measured as :class:`~dmm_rl.training.Trainer` measures one:
+:func:`train_sb3` takes the :class:`~dmm_rl.agents.dqn.DQNConfig` our DQN takes (its defaults are SB3 rl-zoo's
+tuned CartPole-v1 DQN), builds SB3's ``DQN("MlpPolicy", ...)`` with the same settings (:func:`sb3_kwargs`) and
+returns a :class:`~dmm_rl.agents.dqn.TrainResult` measured as :class:`~dmm_rl.runs.training.Trainer` measures
+one:
 
 * every training block is ``frames_per_batch`` env steps then ``updates_per_batch`` gradient steps (SB3's
   ``train_freq`` / ``gradient_steps``); after each block, when ``eval_every`` more env steps are done, a
@@ -34,8 +35,8 @@ import torch
 from torchrl.record.loggers.csv import CSVLogger
 from tqdm.auto import tqdm
 
-from dmm_rl.dqn import DQNConfig, EnvFactory
-from dmm_rl.training import TrainResult
+from dmm_rl.agents.dqn import DQNConfig, EnvFactory
+from dmm_rl.runs.training import TrainResult
 from dmm_rl.transforms import terminated_not_truncated
 
 RL_ZOO_TARGET_UPDATE_INTERVAL = 10  # rl-zoo's CartPole-v1 value, in env steps: one refresh per 256-step block
@@ -130,7 +131,7 @@ def train_sb3(
     step_failure: StepFailure | None = None,
 ) -> TrainResult:
     """Trains SB3's DQN on ``gymnasium.make(config.env_id)`` (or ``gym_env()``) with ``config``'s settings; a
-    drop-in for :func:`dmm_rl.dqn.train` in a runner (see the module docstring for what is measured).
+    drop-in for :func:`dmm_rl.agents.dqn.train` in a runner (see the module docstring for what is measured).
 
     ``make_env``, ``make_eval_env`` and ``resume`` exist for that signature: SB3 runs gymnasium envs, not
     TorchRL env factories, and the peer neither checkpoints nor resumes. Without ``gym_env``, a TorchRL
@@ -257,7 +258,9 @@ def _sb3_classes() -> tuple[type, type]:
         from stable_baselines3.common.callbacks import BaseCallback
         from stable_baselines3.common.type_aliases import RolloutReturn
     except ImportError as err:
-        raise ImportError('dmm_rl.sb3_peer needs stable-baselines3: pip install "dmm_rl[bench]"') from err
+        raise ImportError(
+            'dmm_rl.agents.sb3_peer needs stable-baselines3: pip install "dmm_rl[bench]"'
+        ) from err
 
     class PeerDQN(DQN):
         """SB3's DQN, unchanged but for one hook: before collecting a block (the last block's training
@@ -272,7 +275,7 @@ def _sb3_classes() -> tuple[type, type]:
             return super().collect_rollouts(*args, **kwargs)
 
     class Measure(BaseCallback):
-        """Measures a run as :class:`dmm_rl.training.Trainer` does (see the module docstring)."""
+        """Measures a run as :class:`dmm_rl.runs.training.Trainer` does (see the module docstring)."""
 
         def __init__(self, config: DQNConfig, model, eval_env: gymnasium.Env, logger, bar) -> None:
             super().__init__()

@@ -40,7 +40,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from dmm_rl import atomic
 
 FORMAT = "dmm_rl.checkpoint"
-FORMAT_VERSION = 2  # 2: the agent's and the run loop's states apart (dmm_rl.checkpointer)
+FORMAT_VERSION = 2  # 2: the agent's and the run loop's states apart (dmm_rl.runs.checkpointer)
 MANIFEST = "manifest.json"
 POINTER = "latest"
 _NAME = re.compile(r"ckpt-(\d+)")

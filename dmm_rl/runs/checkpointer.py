@@ -4,7 +4,7 @@ A checkpoint holds the agent's state (``agent.state_dict()``: networks, optimize
 collector counters and its current observation, the training env's internal state), the run loop's
 (:meth:`Trainer.state_dict`: schedule and results), the eval env's internal state, the global RNG states,
 the replay buffer (TorchRL's ``dumps``) and the CSV logs' lengths: a resumed run cuts the lines logged after
-the checkpoint, so that none is there twice. The folder format is :mod:`dmm_rl.checkpoint`'s.
+the checkpoint, so that none is there twice. The folder format is :mod:`dmm_rl.runs.checkpoint`'s.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from pathlib import Path
 
 from torchrl.record.loggers.csv import CSVLogger
 
-from dmm_rl import checkpoint
-from dmm_rl.checkpoint import CheckpointError
-from dmm_rl.training import Trainer
+from dmm_rl.runs import checkpoint
+from dmm_rl.runs.checkpoint import CheckpointError
+from dmm_rl.runs.training import Trainer
 
 
 def collection_state(collector, base_env) -> dict:

@@ -1,6 +1,7 @@
 """The DMM's parts for any algorithm's run: the memory, the recorder in the training env, the reward
-transform in the replay buffer (or in the env). An algorithm (:mod:`dmm_rl.dqn`, :mod:`dmm_rl.sac`)
-builds its own pieces and adds these; with ``config.dmm`` None it is the plain algorithm.
+transform in the replay buffer (or in the env). An algorithm (:mod:`dmm_rl.agents.dqn`,
+:mod:`dmm_rl.agents.sac`) builds its own pieces and adds these; with ``config.dmm`` None it is the plain
+algorithm.
 """
 
 from __future__ import annotations
@@ -8,8 +9,8 @@ from __future__ import annotations
 from torchrl.data import ReplayBuffer
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 
-from dmm_rl.config import DMMConfig, RunConfig
 from dmm_rl.memory import FailureMemory
+from dmm_rl.runs.config import DMMConfig, RunConfig
 from dmm_rl.transforms import DMMReward, FailureRecorder
 
 

@@ -4,7 +4,7 @@ As with DQN, the DMM adds only transforms: a :class:`~dmm_rl.FailureRecorder` in
 :class:`~dmm_rl.DMMReward` in the replay buffer (the penalty at sample time, on the raw continuous action).
 The rest is TorchRL: a ``ProbabilisticActor`` with a ``TanhNormal`` over an ``MLP``, two ``ValueOperator``
 Q-networks, ``Collector``, ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``SACLoss`` (learned
-temperature), ``SoftUpdate`` and ``Adam``. The run around it is :mod:`dmm_rl.run`'s, as for DQN.
+temperature), ``SoftUpdate`` and ``Adam``. The run around it is :mod:`dmm_rl.runs.run`'s, as for DQN.
 """
 
 from __future__ import annotations
@@ -21,18 +21,19 @@ from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from dmm_rl import run, validation
-from dmm_rl.config import RunConfig
-from dmm_rl.dmm import add_buffer_transforms, make_memory, make_training_env
-from dmm_rl.run import Agent, EnvFactory
-from dmm_rl.training import Trainer, TrainResult
+from dmm_rl import validation
+from dmm_rl.agents.dmm import add_buffer_transforms, make_memory, make_training_env
+from dmm_rl.runs import run
+from dmm_rl.runs.config import RunConfig
+from dmm_rl.runs.run import Agent, EnvFactory
+from dmm_rl.runs.training import Trainer, TrainResult
 
 __all__ = ["SAC", "SACConfig", "make_trainer", "train"]
 
 
 @dataclass
 class SACConfig(RunConfig):
-    """Everything a SAC run needs: the :class:`~dmm_rl.config.RunConfig` settings and SAC's own. The
+    """Everything a SAC run needs: the :class:`~dmm_rl.runs.config.RunConfig` settings and SAC's own. The
     defaults are the usual SAC ones for MuJoCo (Haarnoja et al. 2018: 256-256 nets, lr 3e-4, batch 256,
     gamma 0.99, tau 0.005, a learned temperature, one update per env step), on InvertedPendulum-v5."""
 
@@ -161,7 +162,7 @@ class SAC(Agent):
 def make_trainer(
     config: SACConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
 ) -> Trainer:
-    """A SAC run, built and seeded (:func:`dmm_rl.run.build`); call ``close()`` when done."""
+    """A SAC run, built and seeded (:func:`dmm_rl.runs.run.build`); call ``close()`` when done."""
     return run.build(SAC, config, make_env, make_eval_env)
 
 
@@ -171,5 +172,5 @@ def train(
     make_eval_env: EnvFactory | None = None,
     resume: str | os.PathLike | None = None,
 ) -> TrainResult:
-    """Trains one SAC or SAC-DMM agent on one seed (see :func:`dmm_rl.dqn.train` for the arguments)."""
+    """Trains one SAC or SAC-DMM agent on one seed (see :func:`dmm_rl.agents.dqn.train` for the arguments)."""
     return run.train(SAC, config, make_env, make_eval_env, resume)

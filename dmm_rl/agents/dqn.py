@@ -5,7 +5,7 @@ env; a :class:`~dmm_rl.DMMReward` in the replay buffer, the default, or in the e
 exploration, its exploration module. Everything else is TorchRL: ``QValueActor`` over an ``MLP``,
 ``EGreedyModule``, ``Collector``, ``TensorDictReplayBuffer`` over ``LazyTensorStorage``, ``DQNLoss``,
 ``HardUpdate`` and ``Adam``. The run around the algorithm (evaluation schedule, logs, checkpoints) is
-:mod:`dmm_rl.training` and :mod:`dmm_rl.checkpointer`; :func:`train` puts them together.
+:mod:`dmm_rl.runs.training` and :mod:`dmm_rl.runs.checkpointer`; :func:`train` puts them together.
 """
 
 from __future__ import annotations
@@ -23,14 +23,15 @@ from torchrl.envs import EnvBase
 from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from dmm_rl import run, validation
-from dmm_rl.config import DMMConfig, RunConfig, fingerprint, option
-from dmm_rl.dmm import add_buffer_transforms, make_memory, make_reward_transform, make_training_env
+from dmm_rl import validation
+from dmm_rl.agents.dmm import add_buffer_transforms, make_memory, make_reward_transform, make_training_env
 from dmm_rl.exploration import FailureAwareEGreedy
 from dmm_rl.greedy import FirstMaxQValueActor
 from dmm_rl.memory import FailureMemory
-from dmm_rl.run import Agent, EnvFactory
-from dmm_rl.training import Trainer, TrainResult, evaluate
+from dmm_rl.runs import run
+from dmm_rl.runs.config import DMMConfig, RunConfig, fingerprint, option
+from dmm_rl.runs.run import Agent, EnvFactory
+from dmm_rl.runs.training import Trainer, TrainResult, evaluate
 
 __all__ = [
     "DMMConfig",
@@ -51,7 +52,7 @@ __all__ = [
 
 @dataclass
 class DQNConfig(RunConfig):
-    """Everything a DQN run needs: the :class:`~dmm_rl.config.RunConfig` settings and DQN's own. The
+    """Everything a DQN run needs: the :class:`~dmm_rl.runs.config.RunConfig` settings and DQN's own. The
     defaults are SB3 rl-zoo's tuned CartPole-v1 DQN, translated by what the settings do (SB3 refreshes its
     target once per training block of 128 gradient steps)."""
 
@@ -122,7 +123,7 @@ class DQN(Agent):
 
     A variant changes a piece through its hook: :meth:`make_env` (the training env) and :meth:`make_policy`
     (what acts on top of the Q-network: the greedy policy and the exploration module), as
-    :class:`~dmm_rl.safety.SafeDQN` does.
+    :class:`~dmm_rl.agents.safety.SafeDQN` does.
 
     Args:
         config: the run's settings.
@@ -216,7 +217,7 @@ class DQN(Agent):
 def make_trainer(
     config: DQNConfig, make_env: EnvFactory | None = None, make_eval_env: EnvFactory | None = None
 ) -> Trainer:
-    """A DQN run, built and seeded (:func:`dmm_rl.run.build`); call ``close()`` when done."""
+    """A DQN run, built and seeded (:func:`dmm_rl.runs.run.build`); call ``close()`` when done."""
     return run.build(DQN, config, make_env, make_eval_env)
 
 

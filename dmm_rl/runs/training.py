@@ -1,10 +1,10 @@
 """The run layer: what a training run does besides its algorithm.
 
 :class:`Trainer` drives an agent (anything with a ``collector``, an ``actor``, ``learn(data, frames)`` and a
-``state_dict``; :class:`dmm_rl.dqn.DQN` is one) over its collector: it counts frames and the task's
+``state_dict``; :class:`dmm_rl.agents.dqn.DQN` is one) over its collector: it counts frames and the task's
 failures, evaluates greedily on a schedule, logs to CSV, shows a progress bar, stops at the target or the
-budget, saves checkpoints (:class:`~dmm_rl.checkpointer.Checkpointer`), and returns a :class:`TrainResult`.
-Its settings are a :class:`~dmm_rl.config.RunConfig`'s.
+budget, saves checkpoints (:class:`~dmm_rl.runs.checkpointer.Checkpointer`), and returns a
+:class:`TrainResult`. Its settings are a :class:`~dmm_rl.runs.config.RunConfig`'s.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from dmm_rl.config import RunConfig
 from dmm_rl.memory import FailureMemory
+from dmm_rl.runs.config import RunConfig
 from dmm_rl.transforms.predicates import Predicate, failure_mask
 
 
@@ -110,7 +110,7 @@ class Trainer:
             ``state_dict``).
         eval_env: the greedy evaluation and test env.
         collection: where the batches come from instead of ``agent.collector``: an
-            :class:`~dmm_rl.async_collection.AsyncCollection` (collection overlapped with learning).
+            :class:`~dmm_rl.runs.async_collection.AsyncCollection` (collection overlapped with learning).
     """
 
     def __init__(self, config: RunConfig, agent: Any, eval_env: EnvBase, collection: Any = None) -> None:
@@ -212,7 +212,7 @@ class Trainer:
     # -- state ----------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """The loop's own state: its schedule, its results so far (the agent, the envs and the logs are
-        the :class:`~dmm_rl.checkpointer.Checkpointer`'s)."""
+        the :class:`~dmm_rl.runs.checkpointer.Checkpointer`'s)."""
         return {
             "loop": {
                 "next_eval": self.next_eval,

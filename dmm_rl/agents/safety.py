@@ -14,9 +14,9 @@ failed there; the kernel memory reads the same data the same way).
 
 The critic acts on both the greedy and the exploratory action: :class:`RiskFilter` keeps the greedy action
 among the actions with ``Q_risk <= eps`` (the least risky one when none is), and :class:`SafeEGreedy` draws
-exploratory actions uniformly among the same ones. :class:`SafeDQN` is :class:`~dmm_rl.dqn.DQN` with these
-pieces; :func:`train` runs it through :func:`dmm_rl.run.train` (the same Trainer, measures and checkpoints),
-and as a :class:`~dmm_rl.runner.Peer` it plugs into any comparison:
+exploratory actions uniformly among the same ones. :class:`SafeDQN` is :class:`~dmm_rl.agents.dqn.DQN` with
+these pieces; :func:`train` runs it through :func:`dmm_rl.runs.run.train` (the same Trainer, measures and
+checkpoints), and as a :class:`~dmm_rl.comparison.runner.Peer` it plugs into any comparison:
 ``Peer(functools.partial(safety.train, safety=SafetyCriticConfig(...)))``.
 """
 
@@ -36,12 +36,13 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from dmm_rl import run, validation
-from dmm_rl.dqn import DQN, DQNConfig, random_frames
+from dmm_rl import validation
+from dmm_rl.agents.dqn import DQN, DQNConfig, random_frames
 from dmm_rl.failure_log import load_failures
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
-from dmm_rl.run import EnvFactory
-from dmm_rl.training import TrainResult
+from dmm_rl.runs import run
+from dmm_rl.runs.run import EnvFactory
+from dmm_rl.runs.training import TrainResult
 from dmm_rl.transforms import FailureRecorder
 
 FLAG_KEY = "failure"  # the recorder's mark, under "next"
@@ -205,7 +206,7 @@ def pretrain(net: torch.nn.Module, log: str, action_dim: int, steps: int, lr: fl
 class SafeDQN(DQN):
     """DQN whose greedy and exploratory actions stay among those a learned safety critic allows.
 
-    :class:`~dmm_rl.dqn.DQN`'s pieces, two of them changed through its hooks: the training env, whose
+    :class:`~dmm_rl.agents.dqn.DQN`'s pieces, two of them changed through its hooks: the training env, whose
     ``FailureRecorder(None)`` marks the run's failures in the data (:meth:`make_env`), and the policy,
     the filtered greedy action and safe exploration (:meth:`make_policy`); and the critic: a second
     ``QValueActor`` over an ``MLP`` holding ``-Q_risk``, its own ``DQNLoss`` (discount ``gamma_risk``),
@@ -312,9 +313,9 @@ def train(
     *,
     safety: SafetyCriticConfig | None = None,
 ) -> TrainResult:
-    """Trains one :class:`SafeDQN` on ``config``'s settings (a :class:`~dmm_rl.dqn.DQNConfig`, e.g. a task's
-    base config; its ``dmm`` is ignored) and ``safety``'s; the signature of a
-    :class:`~dmm_rl.runner.Peer`."""
+    """Trains one :class:`SafeDQN` on ``config``'s settings (a :class:`~dmm_rl.agents.dqn.DQNConfig`, e.g. a
+    task's base config; its ``dmm`` is ignored) and ``safety``'s; the signature of a
+    :class:`~dmm_rl.comparison.runner.Peer`."""
     fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(DQNConfig)}
     fields["dmm"] = None
     safe = SafeDQNConfig(**fields, safety=safety or SafetyCriticConfig())

@@ -26,9 +26,9 @@ import numpy
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from dmm_rl import checkpoint
-from dmm_rl.config import RunConfig
 from dmm_rl.memory import FailureMemory
+from dmm_rl.runs import checkpoint
+from dmm_rl.runs.config import RunConfig
 
 Failures = tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None  # states, actions, weights
 
@@ -101,7 +101,7 @@ class AsyncCollection:
     docstring). Iterate it as a collector; ``close()`` stops the worker.
 
     Args:
-        agent_class: the agent class the worker builds (as :func:`dmm_rl.run.build` does).
+        agent_class: the agent class the worker builds (as :func:`dmm_rl.runs.run.build` does).
         config: the run's settings (``frame_budget`` sets the number of batches).
         make_env: a picklable factory of the untransformed training env.
         agent: the learner's agent: its actor's weights go to the worker, the worker's failures to its memory.
