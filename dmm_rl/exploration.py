@@ -24,6 +24,7 @@ from torchrl.modules import EGreedyModule
 
 from dmm_rl import validation
 from dmm_rl.memory import FailureMemory
+from dmm_rl.penalty import ActionSpace, FailurePenalty
 
 
 class FailureAwareEGreedy(EGreedyModule):
@@ -78,6 +79,7 @@ class FailureAwareEGreedy(EGreedyModule):
         random_frames = validation.integer(random_frames, "random_frames", "FailureAwareEGreedy", minimum=0)
         super().__init__(spec, eps_init, eps_end, annealing_num_steps, action_key=action_key)
         self.memory = memory
+        self.penalty = FailurePenalty(memory, ActionSpace.of(spec))
         self.beta = beta
         self.observation_key = observation_key
         self.register_buffer("random_frames_left", torch.tensor(random_frames, dtype=torch.long))
@@ -89,7 +91,7 @@ class FailureAwareEGreedy(EGreedyModule):
 
     def action_probs(self, states: torch.Tensor) -> torch.Tensor:
         """The exploratory draw's probabilities ``[B, n_actions]`` for states ``[B, state_dim]``."""
-        return torch.softmax(-self.beta * self.memory.penalty_all_actions(states), dim=-1)
+        return torch.softmax(-self.beta * self.penalty.every_action(states), dim=-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if exploration_type() not in (ExplorationType.RANDOM, None):

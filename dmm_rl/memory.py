@@ -100,7 +100,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         self.register_buffer("_points_version", torch.zeros((), dtype=torch.long), persistent=False)
         self.home_pid = os.getpid()  # the process that made the memory (a pickled copy keeps it)
         self._lock_path: str | None = None  # the cross-process lock, once shared
-        self.backend = PenaltyBackend(self, penalty_mode)
+        self.backend = PenaltyBackend(penalty_mode)
 
     @property
     def penalty_mode(self) -> str:
@@ -113,7 +113,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
     @property
     def penalty_path(self) -> str:
         """The path :meth:`penalty` takes now: ``"dense"`` or ``"indexed"``."""
-        return self.backend.path
+        return self.backend.path(self)
 
     def __len__(self) -> int:
         return min(int(self.total_added), self.capacity)
@@ -142,7 +142,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         return state
 
     def _unpickled(self) -> None:
-        self.backend = PenaltyBackend(self, self.__dict__.pop("backend"))
+        self.backend = PenaltyBackend(self.__dict__.pop("backend"))
 
     @property
     def dtype(self) -> torch.dtype:
@@ -195,63 +195,33 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
 
     # -- reading ----------------------------------------------------------------------------------------
     def penalty(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """``P(s, a)`` of each pair: ``[B, state_dim]``, ``[B, action_dim]`` -> ``[B]``. Dense: exact, in the
-        memory's dtype, chunked to <= 64 MB of temporaries; indexed: within ``1e-6 + 1e-5 * P`` of the exact
-        float64 value. An empty memory gives zeros."""
+        """``P(s, a)``: of each pair (``[B, state_dim]``, ``[B, action_dim]`` -> ``[B]``), or of ``K`` actions
+        per state (``[B, K, action_dim]`` -> ``[B, K]``). Dense: exact, in the memory's dtype, chunked to
+        <= 64 MB of temporaries; indexed: within ``1e-6 + 1e-5 * P`` of the exact float64 value. An empty
+        memory gives zeros. A transform asks a :class:`~dmm_rl.penalty.FailurePenalty` instead, which
+        knows the action space (every action, the max over actions, cached partials)."""
+        actions = torch.as_tensor(actions)
+        if actions.ndim == 3:
+            return self.backend.penalty(self, *self.queries(states, actions, "penalty"))
         states, actions = self._check_pairs(states, actions, "penalty")
-        return self.backend.penalty(states, actions[:, None, :])[:, 0]
+        return self.backend.penalty(self, states, actions[:, None, :])[:, 0]
 
-    def penalty_all_actions(self, states: torch.Tensor) -> torch.Tensor:
-        """``P(s, a)`` for every one-hot action of each state: ``[B, state_dim]`` -> ``[B, action_dim]``."""
-        states = self._check_rows(states, "states", self.state_dim, "penalty_all_actions")
-        return self.backend.penalty(states, self._every_action(len(states)))
-
-    def max_over_actions(self, states: torch.Tensor, one_hot: bool = True) -> torch.Tensor:
-        """``max_a P(s, a)`` per state ``[B, state_dim] -> [B]``: over the one-hot actions, or, with
-        ``one_hot=False``, over a continuous action space. There it is exact for the ``"max"`` aggregate
-        (the nearest failure's state kernel: the max is attained at that failure's own action, dense path);
-        the unbounded ``"sum"`` and ``"noisy_or"`` have no such form and raise."""
-        states = self._check_rows(states, "states", self.state_dim, "max_over_actions")
-        if one_hot:
-            return self.backend.penalty(states, self._every_action(len(states))).amax(-1)
-        if self.aggregate != "max":
+    def queries(
+        self, states: torch.Tensor, actions: torch.Tensor | None, where: str = "queries"
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``[B, state_dim]`` states and ``[B, K, action_dim]`` actions (or None) as finite real tensors in
+        the memory's device and dtype, or a ``ValueError`` naming ``where`` and what is wrong."""
+        states = self._check_rows(states, "states", self.state_dim, where)
+        if actions is None:
+            return states, None
+        actions = torch.as_tensor(actions)
+        if actions.ndim != 3 or actions.shape[0] != len(states):
             raise ValueError(
-                "FailureMemory.max_over_actions: the max over a continuous action space has a closed form "
-                f"for aggregate='max' only (this memory's is {self.aggregate!r})."
+                f"FailureMemory.{where}: actions must have shape [{len(states)}, K, {self.action_dim}], "
+                f"got {tuple(actions.shape)}."
             )
-        if self.kernel != "gaussian":
-            raise ValueError("FailureMemory.max_over_actions: continuous actions need the gaussian kernel.")
-        return self.backend.state_penalty(states)
-
-    def penalty_partial(
-        self, states: torch.Tensor, actions: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Partial aggregates ``[B, K]`` of ``K`` actions per state (``actions [B, K, action_dim]``, None for
-        every one-hot action) and their stamps ``[B, 2]``, for :meth:`penalty_from` to finish later with
-        only the points added since (see :mod:`dmm_rl.kernels.stamps`)."""
-        states, actions = self._check_queries(states, actions, "penalty_partial")
-        return self.backend.partial_with_stamp(states, actions)
-
-    def penalty_from(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor | None,
-        partial: torch.Tensor,
-        stamp: torch.Tensor,
-    ) -> torch.Tensor:
-        """``P [B, K]`` from :meth:`penalty_partial`'s output: a row whose stamp names the points held now
-        gets only the points added since (dense, exact); any other row is computed afresh."""
-        states, actions = self._check_queries(states, actions, "penalty_from")
-        if partial.shape != actions.shape[:2] or stamp.shape != (len(states), 2):
-            raise ValueError(
-                f"FailureMemory.penalty_from: partial {tuple(partial.shape)} and stamp "
-                f"{tuple(stamp.shape)} do not fit {len(states)} states x {actions.shape[1]} actions."
-            )
-        return self.backend.from_partial(states, actions, partial, stamp)
-
-    def _every_action(self, batch: int) -> torch.Tensor:
-        eye = torch.eye(self.action_dim, dtype=self.dtype, device=self.states.device)
-        return eye.expand(batch, -1, -1)
+        flat = self._check_rows(actions.flatten(0, 1), "actions", self.action_dim, where)
+        return states, flat.reshape(actions.shape)
 
     # -- persistence ------------------------------------------------------------------------------------
     def config(self) -> dict:
@@ -391,22 +361,6 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         if not torch.isfinite(value).all():
             raise ValueError(f"FailureMemory.{where}: {name} contains NaN or inf.")
         return value
-
-    def _check_queries(
-        self, states: torch.Tensor, actions: torch.Tensor | None, where: str
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``[B, state_dim]`` states and ``[B, K, action_dim]`` actions (None: every one-hot action)."""
-        states = self._check_rows(states, "states", self.state_dim, where)
-        if actions is None:
-            return states, self._every_action(len(states))
-        actions = torch.as_tensor(actions)
-        if actions.ndim != 3 or actions.shape[0] != len(states):
-            raise ValueError(
-                f"FailureMemory.{where}: actions must have shape [{len(states)}, K, {self.action_dim}], "
-                f"got {tuple(actions.shape)}."
-            )
-        flat = self._check_rows(actions.flatten(0, 1), "actions", self.action_dim, where)
-        return states, flat.reshape(actions.shape)
 
     def _check_weights(self, weights: torch.Tensor | None, n: int) -> torch.Tensor:
         if weights is None:

@@ -15,7 +15,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "dmm_rl"
 LAYERS = [
     ["validation", "atomic", "greedy", "kernels", "shared"],
     ["memory"],
-    ["transforms", "exploration", "failure_log"],
+    ["penalty", "transforms", "exploration", "failure_log"],
     ["runs"],
     ["agents"],
     ["comparison"],
@@ -36,7 +36,17 @@ def imports() -> dict[str, set[str]]:
     graph = {}
     for name, path in modules.items():
         found = set()
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        typing_only = {  # `if TYPE_CHECKING:` imports name a type for the checker, not a runtime dependency
+            id(n)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If) and ast.unparse(node.test) == "TYPE_CHECKING"
+            for stmt in node.body
+            for n in ast.walk(stmt)
+        }
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 for alias in node.names:
                     full = f"{node.module}.{alias.name}"
@@ -89,6 +99,7 @@ def test_the_library_needs_nothing_of_the_harness():
     "module",
     [
         "dmm_rl.memory",
+        "dmm_rl.penalty",
         "dmm_rl.greedy",
         "dmm_rl.exploration",
         "dmm_rl.failure_log",

@@ -1,17 +1,22 @@
-"""Cached partial penalties: FailureMemory.penalty_partial / penalty_from, and DMMReward's use of them in a
-replay buffer (partials stored at extend, brought up to date with the failures recorded since at sample)."""
+"""Cached partial penalties: FailurePenalty.keep / finish, and DMMReward's use of them in a replay buffer
+(partials stored at extend, brought up to date with the failures recorded since at sample)."""
 
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, OneHot, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 import dmm_rl.kernels.stamps as stamps_module
 from dmm_rl import DMMReward, FailureMemory
 from dmm_rl.kernels import AGGREGATES, dense
+from dmm_rl.penalty import EVERY, TAKEN, ActionSpace, FailurePenalty
 from dmm_rl.transforms import CACHE_KEY
+
+
+def penalty_of(memory: FailureMemory) -> FailurePenalty:
+    return FailurePenalty(memory, ActionSpace(True, memory.action_dim))
 
 
 def new_points(memory: FailureMemory, n: int, g: torch.Generator, weights: bool = False) -> None:
@@ -26,21 +31,26 @@ def test_partial_brought_up_to_date_matches_exact(
     aggregate, weights, filled, reference, assert_within_tolerance, reference_all
 ):
     memory, qs, qa, g = filled(2000, 3, aggregate, 0.4, capacity=4000, penalty_mode="indexed")
-    one = qa[:, None, :]
-    partial, stamp = memory.penalty_partial(qs, one)
-    partial_all, stamp_all = memory.penalty_partial(qs)
+    partial, stamp = penalty_of(memory).keep(qs, qa, TAKEN)
+    partial_all, stamp_all = penalty_of(memory).keep(qs, None, EVERY)
     assert partial.shape == (len(qs), 1) and partial_all.shape == (len(qs), 2) and stamp.shape == (len(qs), 2)
-    assert_within_tolerance(memory.penalty_from(qs, one, partial, stamp)[:, 0], reference(memory, qs, qa))
+    assert_within_tolerance(
+        penalty_of(memory).finish(qs, qa, TAKEN, partial, stamp)[:, 0], reference(memory, qs, qa)
+    )
     # rows stamped at different times, points added in between (weighted ones too), then queried
     later = qs.clone()
     new_points(memory, 40, g, weights)
-    partial_b, stamp_b = memory.penalty_partial(later, one)
+    partial_b, stamp_b = penalty_of(memory).keep(later, qa, TAKEN)
     new_points(memory, 25, g, weights)
     mixed_partial, mixed_stamp = torch.cat([partial, partial_b]), torch.cat([stamp, stamp_b])
-    got = memory.penalty_from(torch.cat([qs, later]), torch.cat([one, one]), mixed_partial, mixed_stamp)
+    got = penalty_of(memory).finish(
+        torch.cat([qs, later]), torch.cat([qa, qa]), TAKEN, mixed_partial, mixed_stamp
+    )
     exact = reference(memory, qs, qa)
     assert_within_tolerance(got[:, 0], torch.cat([exact, exact]))
-    assert_within_tolerance(memory.penalty_from(qs, None, partial_all, stamp_all), reference_all(memory, qs))
+    assert_within_tolerance(
+        penalty_of(memory).finish(qs, None, EVERY, partial_all, stamp_all), reference_all(memory, qs)
+    )
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
@@ -48,57 +58,67 @@ def test_stale_partials_are_computed_afresh(
     aggregate, monkeypatch, filled, reference, assert_within_tolerance
 ):
     memory, qs, qa, g = filled(1500, 3, aggregate, 0.4, capacity=1600, penalty_mode="indexed")
-    one = qa[:, None, :]
-    partial, stamp = memory.penalty_partial(qs, one)
+    partial, stamp = penalty_of(memory).keep(qs, qa, TAKEN)
     new_points(memory, 50, g)
     monkeypatch.setattr(stamps_module, "MAX_NEW_POINTS", 20)  # too far behind
-    assert_within_tolerance(memory.penalty_from(qs, one, partial, stamp)[:, 0], reference(memory, qs, qa))
+    assert_within_tolerance(
+        penalty_of(memory).finish(qs, qa, TAKEN, partial, stamp)[:, 0], reference(memory, qs, qa)
+    )
     monkeypatch.undo()
     new_points(memory, 100, g)  # the ring wraps: cached points were overwritten
-    assert_within_tolerance(memory.penalty_from(qs, one, partial, stamp)[:, 0], reference(memory, qs, qa))
+    assert_within_tolerance(
+        penalty_of(memory).finish(qs, qa, TAKEN, partial, stamp)[:, 0], reference(memory, qs, qa)
+    )
     future = stamp.clone()
     future[:, 0] += 10_000  # a stamp ahead of the memory (one restored to an older state)
-    assert_within_tolerance(memory.penalty_from(qs, one, partial, future)[:, 0], reference(memory, qs, qa))
+    assert_within_tolerance(
+        penalty_of(memory).finish(qs, qa, TAKEN, partial, future)[:, 0], reference(memory, qs, qa)
+    )
 
 
 def sentinel(memory: FailureMemory, qs, qa) -> tuple:
     """A stamp of the memory now with a partial that no computation gives: whether it is read shows."""
-    partial, stamp = memory.penalty_partial(qs, qa[:, None, :])
+    partial, stamp = penalty_of(memory).keep(qs, qa, TAKEN)
     return torch.full_like(partial, -50.0 if memory.aggregate == "noisy_or" else 7.0), stamp
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
 def test_a_stamp_holds_for_the_same_points_only(aggregate, filled, reference, assert_within_tolerance):
     memory, qs, qa, g = filled(1500, 3, aggregate, 0.4, capacity=4000, penalty_mode="indexed")
-    one = qa[:, None, :]
     partial, stamp = sentinel(memory, qs, qa)
-    read = memory.penalty_from(qs, one, partial, stamp)[:, 0]
+    read = penalty_of(memory).finish(qs, qa, TAKEN, partial, stamp)[:, 0]
     assert torch.allclose(read, dense.finish(partial[:, 0], aggregate))  # valid: the cache is used
     # the same points elsewhere (a state_dict or file round trip): still valid
     copy = FailureMemory(3, 2, sigma=0.4, capacity=4000, aggregate=aggregate, penalty_mode="indexed")
     copy.load_state_dict(memory.state_dict())
-    assert torch.equal(copy.penalty_from(qs, one, partial, stamp)[:, 0], read)
+    assert torch.equal(penalty_of(copy).finish(qs, qa, TAKEN, partial, stamp)[:, 0], read)
     # cleared and refilled to the same count, replaced by another memory's points, points written by hand
     # and invalidated: not valid, computed afresh
     memory.clear()
     new_points(memory, 1500, g)
-    assert_within_tolerance(memory.penalty_from(qs, one, partial, stamp)[:, 0], reference(memory, qs, qa))
+    assert_within_tolerance(
+        penalty_of(memory).finish(qs, qa, TAKEN, partial, stamp)[:, 0], reference(memory, qs, qa)
+    )
     other, *_ = filled(1500, 3, aggregate, 0.4, seed=5, capacity=4000)
     copy.load_state_dict(other.state_dict())
-    assert_within_tolerance(copy.penalty_from(qs, one, partial, stamp)[:, 0], reference(other, qs, qa))
+    assert_within_tolerance(
+        penalty_of(copy).finish(qs, qa, TAKEN, partial, stamp)[:, 0], reference(other, qs, qa)
+    )
     partial, stamp = sentinel(copy, qs, qa)
     copy.states[7] += 0.01
     copy.invalidate_index()
-    assert_within_tolerance(copy.penalty_from(qs, one, partial, stamp)[:, 0], reference(copy, qs, qa))
+    assert_within_tolerance(
+        penalty_of(copy).finish(qs, qa, TAKEN, partial, stamp)[:, 0], reference(copy, qs, qa)
+    )
 
 
-def test_penalty_from_rejects_mismatched_shapes(filled):
+def test_finishing_rejects_mismatched_shapes(filled):
     memory, qs, qa, _ = filled(100, 2, "max", 0.3, penalty_mode="indexed")
-    partial, stamp = memory.penalty_partial(qs, qa[:, None, :])
+    partial, stamp = penalty_of(memory).keep(qs, qa, TAKEN)
     with pytest.raises(ValueError, match="do not fit"):
-        memory.penalty_from(qs, qa[:, None, :], partial[:-1], stamp)
-    with pytest.raises(ValueError, match=r"\[B, K, 2\]|shape \["):
-        memory.penalty_partial(qs, qa)
+        penalty_of(memory).finish(qs, qa, TAKEN, partial[:-1], stamp)
+    with pytest.raises(ValueError, match=r"shape \["):
+        penalty_of(memory).keep(qs, qa[:, None, :], TAKEN)
 
 
 def transitions(n: int, g: torch.Generator) -> TensorDict:
@@ -113,7 +133,7 @@ def transitions(n: int, g: torch.Generator) -> TensorDict:
 def test_buffer_rewards_with_cache_match_direct_shaping(shaping, aggregate, filled, reference_all):
     g = torch.Generator().manual_seed(1)
     memory, *_ = filled(1500, 3, aggregate, 0.5, capacity=5000, penalty_mode="indexed")
-    shaping_t = DMMReward(memory, lam=0.5, shaping=shaping)
+    shaping_t = DMMReward(memory, lam=0.5, shaping=shaping, action_spec=OneHot(2))
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=200)
     buffer.append_transform(shaping_t)
     for _ in range(3):  # extend, record failures, extend again: rows of several stamps

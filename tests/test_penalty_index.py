@@ -7,6 +7,7 @@ import torch
 import dmm_rl.kernels.backend as backend_module
 from dmm_rl import FailureMemory
 from dmm_rl.kernels import tiled as kernels
+from dmm_rl.penalty import ActionSpace, FailurePenalty
 
 AGGREGATES = ["sum", "max", "noisy_or"]
 
@@ -69,9 +70,10 @@ def test_factorised_equals_direct_for_one_hot_actions(
 
 @pytest.mark.parametrize("mode", ["dense", "indexed"])
 @pytest.mark.parametrize("aggregate", AGGREGATES)
-def test_penalty_all_actions_is_each_action(mode, aggregate, filled, reference, assert_within_tolerance):
+def test_every_action_is_each_action(mode, aggregate, filled, reference, assert_within_tolerance):
     memory, qs, _, _ = filled(1500, 3, aggregate, 0.5, n_actions=3, penalty_mode=mode)
-    every = memory.penalty_all_actions(qs)
+    every = FailurePenalty(memory, ActionSpace(True, 3)).every_action(qs)
+    assert torch.equal(every, memory.penalty(qs, torch.eye(3).expand(len(qs), 3, 3)))  # K actions per state
     assert every.shape == (len(qs), 3)
     for a in range(3):
         qa = torch.eye(3)[a].expand(len(qs), -1)
@@ -169,4 +171,5 @@ def test_same_points_give_the_same_bits_whatever_the_query_history(aggregate, fi
         fresh.load_state_dict(memory.state_dict())
         assert memory.penalty_path == fresh.penalty_path
         assert torch.equal(memory.penalty(qs, qa), fresh.penalty(qs, qa))
-        assert torch.equal(memory.penalty_all_actions(qs), fresh.penalty_all_actions(qs))
+        every = torch.eye(2).expand(len(qs), 2, 2)
+        assert torch.equal(memory.penalty(qs, every), fresh.penalty(qs, every))

@@ -198,3 +198,13 @@ def test_paper_sum_makes_ending_early_pay():
     bounded = FailureMemory(4, 2, sigma=1.0, aggregate="max")
     bounded.add(memory.states[: len(memory)], memory.actions[: len(memory)])
     assert (1.0 - 0.5 * bounded.penalty(s, a)).min() >= 0.5
+
+
+def test_the_transforms_declare_what_they_read_and_write():
+    """As TorchRL's own transforms do: in_keys are what a transform reads, out_keys what it writes."""
+    memory = FailureMemory(4, 2)
+    reward = DMMReward(memory, lam=0.5)
+    assert reward.in_keys == ["observation", "action", "reward"]
+    assert reward.out_keys == ["reward", "env_reward"]
+    assert FailureRecorder(memory).in_keys == ["observation", "action"]
+    assert FailureRecorder(memory).out_keys == ["failure"] and FailureRecorder(None, flag_key=None).out_keys == []

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, OneHot, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, OneHot, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 from torchrl.modules import EGreedyModule
@@ -14,7 +14,9 @@ from torchrl.modules import EGreedyModule
 from dmm_rl import DMMReward, FailureMemory
 from dmm_rl.agents.dqn import DMMConfig, DQNConfig, make_trainer
 from dmm_rl.exploration import FailureAwareEGreedy
+from dmm_rl.penalty import ActionSpace, FailurePenalty
 
+ONE_HOT = OneHot(2)
 EYE = torch.eye(2)
 
 
@@ -55,7 +57,7 @@ def test_penalty_shaping_is_eq_2_by_hand():
 
 def test_contrastive_shaping_by_hand():
     memory = two_failures()
-    shaping = DMMReward(memory, lam=0.5, shaping="contrastive")
+    shaping = DMMReward(memory, lam=0.5, shaping="contrastive", action_spec=ONE_HOT)
     # at s = 0.5: P(a=0) = max(k(0.25), k(2.25 + 2)), P(a=1) = max(k(0.25 + 2), k(2.25))
     p0, p1 = max(kernel(0.25), kernel(4.25)), max(kernel(2.25), kernel(2.25))
     out0 = shaping(transition(0.5, 0, 0.6))["next", "reward"].item()
@@ -68,7 +70,7 @@ def test_contrastive_shaping_by_hand():
 def test_contrastive_shaping_reads_a_tied_greedy_action_as_the_env_does():
     """TorchRL's greedy QValueModule marks every tied maximum (a row [1, 1]); the env executes the first."""
     memory = two_failures()
-    shaping = DMMReward(memory, lam=0.5, shaping="contrastive")
+    shaping = DMMReward(memory, lam=0.5, shaping="contrastive", action_spec=ONE_HOT)
     tied = transition(0.5, 0, 0.6)
     tied["action"] = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
     assert shaping(tied)["next", "reward"].item() == shaping(transition(0.5, 0, 0.6))["next", "reward"].item()
@@ -79,13 +81,15 @@ def test_contrastive_shaping_needs_one_hot_actions():
     td = transition(0.5, 0, 0.6)
     td["action"] = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
     with pytest.raises(ValueError, match="one-hot"):
-        DMMReward(memory, lam=0.5, shaping="contrastive")(td)
+        DMMReward(memory, lam=0.5, shaping="contrastive", action_spec=ONE_HOT)(td)
 
 
 def test_potential_shaping_by_hand():
     memory = two_failures()
     gamma, lam = 0.9, 0.5
-    out = DMMReward(memory, lam=lam, shaping="potential", gamma=gamma)(transition(0.0, 1, 1.0))
+    out = DMMReward(memory, lam=lam, shaping="potential", gamma=gamma, action_spec=ONE_HOT)(
+        transition(0.0, 1, 1.0)
+    )
 
     def phi(s):  # -lam * max_a P(s, a): the nearest failure's state kernel
         return -lam * max(kernel(s**2), kernel((s - 2) ** 2))
@@ -109,7 +113,7 @@ def test_potential_shaping_telescopes_over_a_recorded_episode():
     discounted = (shaping * gamma ** torch.arange(steps, dtype=torch.float64)).sum()
 
     def phi(s):
-        return -lam * memory.penalty_all_actions(s.double()[None]).amax().item()
+        return -lam * memory.penalty(s.double()[None], EYE[None].double()).amax().item()
 
     expected = gamma**steps * phi(episode["next", "observation"][-1]) - phi(episode["observation"][0])
     # float32 rewards, summed over the episode
@@ -125,11 +129,16 @@ def test_variants_pass_check_env_specs_and_run_in_a_buffer(shaping):
     check_env_specs(env, seed=0)
     data = GymEnv("CartPole-v1").rollout(30)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(50), batch_size=8)
-    buffer.append_transform(DMMReward(memory, lam=0.5, shaping=shaping))
+    buffer.append_transform(DMMReward(memory, lam=0.5, shaping=shaping, action_spec=env.action_spec))
     buffer.extend(data)
     shaped = buffer[:]
     assert torch.isfinite(shaped["next", "reward"]).all()
     assert not torch.equal(shaped["next", "reward"], shaped["next", "env_reward"])
+    # in a buffer the action space is not known unless given: every action asked of it is refused
+    unknown = TensorDictReplayBuffer(storage=LazyTensorStorage(50), batch_size=8)
+    unknown.append_transform(DMMReward(memory, lam=0.5, shaping=shaping))
+    with pytest.raises(ValueError, match="action_spec"):
+        unknown.extend(data)
 
 
 def test_bad_shaping_arguments():
@@ -364,17 +373,17 @@ def test_potential_on_continuous_actions_takes_the_max_over_the_action_space():
     the penalty of one fixed action (P(0, a = 1) = exp(-12.5))."""
     memory = FailureMemory(1, 1, sigma=0.5, aggregate="max")
     memory.add(torch.zeros(1, 1), torch.tensor([[-1.5]]))
-    reward = DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0)
+    box = Bounded(-2.0, 2.0, shape=(1,))
+    reward = DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0, action_spec=box)
     states, actions, next_states = torch.zeros(1, 1), torch.tensor([[0.3]]), torch.full((1, 1), 10.0)
     shaped = reward.shaped(states, actions, torch.zeros(1, 1), next_states)
     assert shaped.item() == pytest.approx(1.0)  # gamma Phi(10) - Phi(0) = 0 - (-1)
-    assert memory.max_over_actions(torch.tensor([[0.5]]), one_hot=False).item() == pytest.approx(
-        math.exp(-0.5)
-    )
+    penalty = FailurePenalty(memory, ActionSpace.of(box))
+    assert penalty.max_over_actions(torch.tensor([[0.5]])).item() == pytest.approx(math.exp(-0.5))
     summed = FailureMemory(1, 1, sigma=0.5, aggregate="sum")
     summed.add(torch.zeros(1, 1), torch.tensor([[-1.5]]))
-    with pytest.raises(ValueError, match="closed form for aggregate='max' only"):
-        DMMReward(summed, lam=1.0, shaping="potential").shaped(
+    with pytest.raises(ValueError, match="aggregate='max' only"):
+        DMMReward(summed, lam=1.0, shaping="potential", action_spec=box).shaped(
             states, actions, torch.zeros(1, 1), next_states
         )
 
@@ -391,6 +400,7 @@ def test_potential_on_continuous_actions_in_a_replay_buffer():
         [4],
     )
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10), batch_size=4)
-    buffer.append_transform(DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0))
+    box = Bounded(-1.0, 1.0, shape=(1,))
+    buffer.append_transform(DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0, action_spec=box))
     buffer.extend(data)
     assert torch.allclose(buffer.sample()["next", "reward"], torch.ones(4, 1))

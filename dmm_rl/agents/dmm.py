@@ -6,7 +6,7 @@ algorithm.
 
 from __future__ import annotations
 
-from torchrl.data import ReplayBuffer
+from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 
 from dmm_rl.memory import FailureMemory
@@ -33,9 +33,12 @@ def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
     return FailureMemory(**dims, **kernel)
 
 
-def make_reward_transform(dmm: DMMConfig, memory: FailureMemory, gamma: float) -> DMMReward:
-    """The DMMReward of ``dmm`` (its shaping; ``gamma`` is the learner's, for the potential-based form)."""
-    return DMMReward(memory, dmm.lam, shaping=dmm.shaping, gamma=gamma)
+def make_reward_transform(
+    dmm: DMMConfig, memory: FailureMemory, gamma: float, action_spec: TensorSpec
+) -> DMMReward:
+    """The DMMReward of ``dmm`` (its shaping; ``gamma`` is the learner's, for the potential-based form;
+    ``action_spec`` the env's, for the forms that ask about every action or the max over them)."""
+    return DMMReward(memory, dmm.lam, shaping=dmm.shaping, gamma=gamma, action_spec=action_spec)
 
 
 def make_training_env(
@@ -49,14 +52,18 @@ def make_training_env(
         predicate = dmm.predicate or config.failure
         transforms.append(FailureRecorder(memory, predicate, steps_before=dmm.steps_before, decay=dmm.decay))
         if dmm.penalty_at == "collect" and dmm.lam > 0:
-            transforms.append(make_reward_transform(dmm, memory, gamma))
+            transforms.append(make_reward_transform(dmm, memory, gamma, base.action_spec))
     return TransformedEnv(base, Compose(*transforms))
 
 
 def add_buffer_transforms(
-    buffer: ReplayBuffer, config: RunConfig, memory: FailureMemory | None, gamma: float
-):
+    buffer: ReplayBuffer,
+    config: RunConfig,
+    memory: FailureMemory | None,
+    gamma: float,
+    action_spec: TensorSpec,
+) -> None:
     """Appends the DMMReward that shapes sampled rewards (the default ``penalty_at="sample"``)."""
     dmm = config.dmm
     if dmm is not None and dmm.penalty_at == "sample" and dmm.lam > 0:
-        buffer.append_transform(make_reward_transform(dmm, memory, gamma))
+        buffer.append_transform(make_reward_transform(dmm, memory, gamma, action_spec))

@@ -152,7 +152,7 @@ class DQN(Agent):
         # `updates_per_batch` separate draws, and the buffer's transforms (the DMM penalty) run once a block.
         block_size = c.batch_size * c.updates_per_batch
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.buffer_size), batch_size=block_size)
-        add_buffer_transforms(self.buffer, c, self.memory, c.gamma)
+        add_buffer_transforms(self.buffer, c, self.memory, c.gamma, self.env.action_spec)
         self.loss = DQNLoss(
             self.q_actor, loss_function=c.loss_function, delay_value=True, double_dqn=c.double_dqn
         )

@@ -118,7 +118,7 @@ class SAC(Agent):
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(c.buffer_size), batch_size=c.batch_size * c.updates_per_batch
         )
-        add_buffer_transforms(self.buffer, c, self.memory, c.gamma)
+        add_buffer_transforms(self.buffer, c, self.memory, c.gamma, self.env.action_spec)
         self.loss = SACLoss(
             self.actor,
             qvalue,

@@ -10,12 +10,17 @@ the points added since. Everything here is derived from the memory's buffers and
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
 from dmm_rl import validation
 from dmm_rl.kernels import tiled
 from dmm_rl.kernels.dense import combine, dense_partial, finish, floor
 from dmm_rl.kernels.stamps import PrefixFingerprints, fresh_rows
+
+if TYPE_CHECKING:
+    from dmm_rl.memory import FailureMemory
 
 PENALTY_MODES = ("auto", "dense", "indexed")
 CHUNK_BYTES = 64 * 2**20  # what a dense call may use for its [queries x memory-chunk] temporaries
@@ -47,15 +52,15 @@ class IndexCache:
 
 
 class PenaltyBackend:
-    """The penalty of a :class:`~dmm_rl.FailureMemory`'s points, by the path ``mode`` picks.
+    """The penalty of a :class:`~dmm_rl.FailureMemory`'s points, by the path ``mode`` picks, and what that
+    path derives from them (the index, the stamps' fingerprints). A memory owns one and passes itself to
+    each call (``m``): the backend reads its buffers then and holds no reference to it.
 
     Args:
-        memory: the memory whose buffers it reads (its ring, weights, sigma, scale, aggregate, kernel).
         mode: ``"auto"``, or ``"dense"`` / ``"indexed"`` to force a path (tests, benchmarks).
     """
 
-    def __init__(self, memory, mode: str = "auto") -> None:
-        self.memory = memory
+    def __init__(self, mode: str = "auto") -> None:
         self.mode = mode
         self.cache: IndexCache | None = None
         self.fingerprints = PrefixFingerprints()
@@ -75,118 +80,118 @@ class PenaltyBackend:
         self.cache = None
         self.fingerprints.reset()
 
-    @property
-    def path(self) -> str:
-        """``"dense"`` or ``"indexed"``: the path a query takes now (a choice; nothing is built here)."""
-        m = self.memory
+    def path(self, m: FailureMemory) -> str:
+        """``"dense"`` or ``"indexed"``: the path a query of ``m`` takes now (a choice; nothing is built)."""
         if m.kernel == "donut":
             return "dense"
         if self.mode != "auto":
             return self.mode
         if m.states.device.type != "cpu" or len(m) < min(INDEX_MIN_SIZE[m.aggregate].values()):
             return "dense"
-        return "indexed" if self._prepared().wanted else "dense"
+        return "indexed" if self._prepared(m).wanted else "dense"
 
     # -- queries: actions [B, K, action_dim] -> [B, K] ------------------------------------------------
-    def penalty(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.finish(self.partial(states, actions))
+    def penalty(self, m: FailureMemory, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.finish(m, self.partial(m, states, actions))
 
-    def partial(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def partial(self, m: FailureMemory, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Partial aggregates of ``K`` actions per state."""
         batch, n_act = actions.shape[:2]
-        if len(self.memory) == 0 or batch == 0:
+        if len(m) == 0 or batch == 0:
             return states.new_zeros(batch, n_act)
-        if self.path == "indexed":
-            return self._indexed(states, actions)
-        joined = self._joined(states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
-        return self._dense(joined).reshape(batch, n_act)
+        if self.path(m) == "indexed":
+            return self._indexed(m, states, actions)
+        joined = self._joined(m, states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
+        return self._dense(m, joined).reshape(batch, n_act)
 
-    def state_penalty(self, states: torch.Tensor) -> torch.Tensor:
+    def state_penalty(self, m: FailureMemory, states: torch.Tensor) -> torch.Tensor:
         """``max_i w_i exp(-|s - s_i|^2 / (2 sigma^2))`` per state (dense, exact): the "max" aggregate's
         ``max_a P(s, a)`` over a continuous action space, attained at the nearest failure's own action."""
-        m = self.memory
         size = len(m)
         if size == 0 or len(states) == 0:
             return states.new_zeros(len(states))
-        points = self._with_weight(self._scaled(m.states[:size]), slice(0, size))
-        queries = self._with_weight(self._scaled(states))
-        return self.finish(dense_partial(queries, points, self._inv_two_var(), "max", CHUNK_BYTES))
+        points = self._with_weight(m, self._scaled(m, m.states[:size]), slice(0, size))
+        queries = self._with_weight(m, self._scaled(m, states))
+        return self.finish(m, dense_partial(queries, points, self._inv_two_var(m), "max", CHUNK_BYTES))
 
-    def finish(self, partial: torch.Tensor) -> torch.Tensor:
-        return floor(finish(partial, self.memory.aggregate), len(self.memory), self.memory.dtype)
+    def finish(self, m: FailureMemory, partial: torch.Tensor) -> torch.Tensor:
+        return floor(finish(partial, m.aggregate), len(m), m.dtype)
 
     def partial_with_stamp(
-        self, states: torch.Tensor, actions: torch.Tensor
+        self, m: FailureMemory, states: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Partials now and their stamps ``[B, 2]``; on the dense path, or once the ring has wrapped, no
         partial is kept (zeros, fingerprint -1)."""
-        m = self.memory
         total = int(m.total_added)
-        prints = self._prints() if self.path == "indexed" else None
+        prints = self._prints(m) if self.path(m) == "indexed" else None
         stamp = torch.tensor([total, -1], device=states.device).expand(len(states), 2).clone()
         if prints is None:
             return states.new_zeros(actions.shape[:2]), stamp
         stamp[:, 1] = prints[total]
-        return self.partial(states, actions), stamp
+        return self.partial(m, states, actions), stamp
 
     def from_partial(
-        self, states: torch.Tensor, actions: torch.Tensor, partial: torch.Tensor, stamp: torch.Tensor
+        self,
+        m: FailureMemory,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        partial: torch.Tensor,
+        stamp: torch.Tensor,
     ) -> torch.Tensor:
         """``P`` from cached partials: a row whose stamp is fresh gets only the points added since (dense,
         exact), any other row is computed afresh."""
-        m = self.memory
         total = int(m.total_added)
-        prints = self._prints() if self.path == "indexed" else None
+        prints = self._prints(m) if self.path(m) == "indexed" else None
         if prints is None:
-            return self.finish(self.partial(states, actions))
+            return self.finish(m, self.partial(m, states, actions))
         stamp = stamp.to(states.device)
         fresh = fresh_rows(stamp, prints, total, len(m))
         partial = partial.to(device=states.device, dtype=m.dtype).clone()
         stale = ~fresh
         if stale.any():
-            partial[stale] = self.partial(states[stale], actions[stale])
+            partial[stale] = self.partial(m, states[stale], actions[stale])
         since = stamp[:, 0]
         behind = fresh & (since < total)
         if behind.any():
             ids = torch.arange(int(since[behind].min()), total, device=m.states.device)  # slot = id
-            points = self._with_weight(self._joined(m.states[ids], m.actions[ids]), ids)
+            points = self._with_weight(m, self._joined(m, m.states[ids], m.actions[ids]), ids)
             n_act = actions.shape[1]
             queries = self._with_weight(
-                self._joined(states[behind].repeat_interleave(n_act, 0), actions[behind].flatten(0, 1))
+                m, self._joined(m, states[behind].repeat_interleave(n_act, 0), actions[behind].flatten(0, 1))
             )
             new = dense_partial(
                 queries,
                 points,
-                self._inv_two_var(),
+                self._inv_two_var(m),
                 m.aggregate,
                 CHUNK_BYTES,
                 point_ids=ids,
                 first_id=since[behind].repeat_interleave(n_act),
             )
             partial[behind] = combine(partial[behind], new.reshape(-1, n_act), m.aggregate)
-        return self.finish(partial)
+        return self.finish(m, partial)
 
-    def _prints(self) -> torch.Tensor | None:
-        m = self.memory
+    def _prints(self, m: FailureMemory) -> torch.Tensor | None:
         if self._fingerprinted != m.version:  # the points were replaced here or in another process
             self.fingerprints.reset()
             self._fingerprinted = m.version
         return self.fingerprints.upto(m.states, m.actions, m.weights, int(m.total_added), m.capacity)
 
     # -- geometry: one place that scales the states and joins them with the actions -------------------
-    def _scaled(self, states: torch.Tensor) -> torch.Tensor:
-        scale = self.memory.state_scale
+    def _scaled(self, m: FailureMemory, states: torch.Tensor) -> torch.Tensor:
+        scale = m.state_scale
         return states / scale.to(device=states.device, dtype=states.dtype) if scale.numel() else states
 
-    def _joined(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def _joined(self, m: FailureMemory, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """One vector per pair, ``[scaled state, action]``: one distance covers both terms of eq. 1."""
-        return torch.cat([self._scaled(states), actions.to(states.dtype)], dim=-1)
+        return torch.cat([self._scaled(m, states), actions.to(states.dtype)], dim=-1)
 
-    def _with_weight(self, vectors: torch.Tensor, slots: torch.Tensor | slice | None = None) -> torch.Tensor:
+    def _with_weight(
+        self, m: FailureMemory, vectors: torch.Tensor, slots: torch.Tensor | slice | None = None
+    ) -> torch.Tensor:
         """``vectors`` with the weight coordinate appended when some point is weighted: the points' (of
         ``slots``) ``sqrt(-2 sigma^2 ln w)``, or 0 for queries (``slots`` None): then
         ``exp(-(d^2 + c_i^2) / (2 sigma^2)) = w_i * k_i``, exact on both paths."""
-        m = self.memory
         if not m.weighted:
             return vectors
         if slots is None:
@@ -196,45 +201,43 @@ class PenaltyBackend:
             column = (-2.0 * float(m.sigma) ** 2 * torch.log(w)).sqrt().to(vectors.dtype)[:, None]
         return torch.cat([vectors, column], 1)
 
-    def _inv_two_var(self) -> float:
-        return 1.0 / (2.0 * float(self.memory.sigma) ** 2)
+    def _inv_two_var(self, m: FailureMemory) -> float:
+        return 1.0 / (2.0 * float(m.sigma) ** 2)
 
     # -- the dense path -------------------------------------------------------------------------------
-    def _dense(self, queries: torch.Tensor) -> torch.Tensor:
-        m = self.memory
+    def _dense(self, m: FailureMemory, queries: torch.Tensor) -> torch.Tensor:
         size = len(m)
-        points = self._with_weight(self._joined(m.states[:size], m.actions[:size]), slice(0, size))
+        points = self._with_weight(m, self._joined(m, m.states[:size], m.actions[:size]), slice(0, size))
         ratio = m.donut_ratio if m.kernel == "donut" else None
         return dense_partial(
-            self._with_weight(queries),
+            self._with_weight(m, queries),
             points,
-            self._inv_two_var(),
+            self._inv_two_var(m),
             m.aggregate,
             CHUNK_BYTES,
             donut_ratio=ratio,
         )
 
     # -- the indexed path -----------------------------------------------------------------------------
-    def _indexed(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def _indexed(self, m: FailureMemory, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Indexed partials of ``A`` actions per state (``actions``: ``[B, A, action_dim]``): ``[B, A]``."""
-        m = self.memory
-        cache = self._prepared(build=True)
+        cache = self._prepared(m, build=True)
         index, total = cache.index, int(m.total_added)
         device = states.device
         batch, n_act = actions.shape[:2]
         flat = (states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
         n_tail = total - cache.built_total
         slots = torch.arange(cache.built_total, total, device=m.states.device) % m.capacity
-        extent = max(index.max_abs, float(self._joined(*flat).abs().max()))
+        extent = max(index.max_abs, float(self._joined(m, *flat).abs().max()))
         if n_tail > 0:
-            extent = max(extent, float(self._joined(m.states[slots], m.actions[slots]).abs().max()))
+            extent = max(extent, float(self._joined(m, m.states[slots], m.actions[slots]).abs().max()))
         if extent > tiled.MAX_ABS:  # such coordinates overflow the float32 bounds and meet the FAR markers
-            return self._dense(self._joined(*flat)).reshape(batch, n_act)
+            return self._dense(m, self._joined(m, *flat)).reshape(batch, n_act)
         states, actions = states.cpu().double(), actions.cpu().double()
-        inv_two_var = self._inv_two_var()
-        scaled = self._with_weight(self._scaled(states))
+        inv_two_var = self._inv_two_var(m)
+        scaled = self._with_weight(m, self._scaled(m, states))
         joined = self._with_weight(
-            self._joined(states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
+            m, self._joined(m, states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
         )
         # the tail: points written since the build, exact and dense; their old points leave the index
         if total > cache.synced_total:
@@ -242,9 +245,9 @@ class PenaltyBackend:
             cache.synced_total = total
         base = joined.new_zeros(batch * n_act)
         if n_tail > 0:
-            tail = self._joined(m.states[slots].cpu().double(), m.actions[slots].cpu().double())
+            tail = self._joined(m, m.states[slots].cpu().double(), m.actions[slots].cpu().double())
             base = dense_partial(
-                joined, self._with_weight(tail, slots), inv_two_var, m.aggregate, CHUNK_BYTES
+                joined, self._with_weight(m, tail, slots), inv_two_var, m.aggregate, CHUNK_BYTES
             )
         if cache.groups is None:  # one group of joined vectors
             q, log_w = joined, joined.new_zeros(batch * n_act, 1, 1)
@@ -259,7 +262,7 @@ class PenaltyBackend:
         partial = index.query(q, log_w, base, m.aggregate, inv_two_var, m.dtype)
         return partial.reshape(batch, n_act).to(device=device, dtype=m.dtype)
 
-    def _prepared(self, build: bool = False) -> IndexCache:
+    def _prepared(self, m: FailureMemory, build: bool = False) -> IndexCache:
         """The current index plan, made again when stale (new points past the tail, other buffers), with
         its tiles built when ``build``.
 
@@ -267,35 +270,33 @@ class PenaltyBackend:
         newer ones wait in the dense tail: a function of ``total_added`` alone, so that every process holding
         the same points gives the same bits (a resumed run those of the uninterrupted one). Once it has
         wrapped, it is rebuilt over what the ring holds whenever the tail grows past its limit."""
-        m = self.memory
         total = int(m.total_added)
         key = (m.version, m.states.data_ptr(), m.dtype, tuple(m.state_scale.tolist()), m.weighted)
         cache = self.cache
         if cache is not None and total <= m.capacity:
-            moved = cache.built_total != self._indexed_until(total)
+            moved = cache.built_total != self._indexed_until(m, total)
         else:
             moved = cache is not None and not 0 <= total - cache.built_total <= cache.tail_limit
         if cache is None or cache.key != key or moved or (build and cache.index is None):
-            cache = self.cache = self._plan(key, total, build)
+            cache = self.cache = self._plan(m, key, total, build)
         return cache
 
-    def _tail_limit(self, size: int) -> int:
+    def _tail_limit(self, m: FailureMemory, size: int) -> int:
         """The most new points the dense tail holds before a rebuild: a power of two, ``size / 16`` within
         ``[256, 4096]``, and at most ``size`` and half the capacity (distinct slots)."""
-        limit = max(1, min(4096, max(256, size // 16), size, self.memory.capacity // 2))
+        limit = max(1, min(4096, max(256, size // 16), size, m.capacity // 2))
         return 1 << (limit.bit_length() - 1)
 
-    def _indexed_until(self, total: int) -> int:
+    def _indexed_until(self, m: FailureMemory, total: int) -> int:
         """The points ``[0, n)`` an index holds at ``total`` points added (ring not wrapped): ``n >= 1`` for
         ``total >= 1``."""
-        return total - total % self._tail_limit(total)
+        return total - total % self._tail_limit(m, total)
 
-    def _plan(self, key: tuple, total: int, build: bool) -> IndexCache:
+    def _plan(self, m: FailureMemory, key: tuple, total: int, build: bool) -> IndexCache:
         """Whether the index pays here (``auto``), and its tiles when ``build`` (also where it does not:
         a forced ``"indexed"`` mode)."""
-        m = self.memory
         wrapped = total > m.capacity
-        built = total if wrapped else self._indexed_until(total)
+        built = total if wrapped else self._indexed_until(m, total)
         size = len(m) if wrapped else built  # the index holds slots [0, size) of the ring
         actions = m.actions[:size].cpu()
         found = tiled.discrete_groups(actions)
@@ -307,18 +308,18 @@ class PenaltyBackend:
             and min_size is not None
             and len(m) >= min_size
         )
-        cache = IndexCache(key, built, total, self._tail_limit(len(m)), wanted)
+        cache = IndexCache(key, built, total, self._tail_limit(m, len(m)), wanted)
         if not build:
             return cache
         states = m.states[:size].cpu().double()
         if found is not None:
             groups, group_of = found
-            coords, n_groups = self._scaled(states), len(groups)
+            coords, n_groups = self._scaled(m, states), len(groups)
             cache.groups = groups.double()
         else:
-            coords = self._joined(states, actions.double())
+            coords = self._joined(m, states, actions.double())
             group_of, n_groups = torch.zeros(size, dtype=torch.long), 1
-        coords = self._with_weight(coords, slice(0, size))
+        coords = self._with_weight(m, coords, slice(0, size))
         cache.index = tiled.TileIndex(
             coords.numpy(),
             torch.arange(size).numpy(),

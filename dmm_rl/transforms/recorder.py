@@ -68,7 +68,11 @@ class FailureRecorder(Transform):
             )
         if predicate is not None and not callable(predicate):
             raise TypeError(f"FailureRecorder: predicate must be callable, got {predicate!r}.")
-        super().__init__(in_keys=[observation_key, action_key], out_keys=[])
+        # it reads the time-t observation and action (and what the predicate reads under "next") and writes
+        # the failure mark under "next"
+        super().__init__(
+            in_keys=[observation_key, action_key], out_keys=[] if flag_key is None else [flag_key]
+        )
         self.memory = memory
         self.predicate = predicate or terminated_not_truncated
         self.observation_key = observation_key

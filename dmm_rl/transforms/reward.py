@@ -5,12 +5,14 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from dmm_rl import validation
 from dmm_rl.memory import FailureMemory
-from dmm_rl.transforms.replay_cache import CACHE_KEY, ReplayPenaltyCache
+from dmm_rl.penalty import TAKEN, ActionSpace, FailurePenalty
+from dmm_rl.transforms import replay_cache
+from dmm_rl.transforms.replay_cache import CACHE_KEY
 from dmm_rl.transforms.shaping import SHAPINGS, make_shaping
 
 
@@ -29,11 +31,18 @@ class DMMReward(Transform):
       (never twice), with each transition's partial penalties kept at ``extend`` where that pays
       (:mod:`dmm_rl.transforms.replay_cache`).
 
+    It reads ``observation_key`` and ``action_key`` (time t) and the reward, and writes the reward and
+    ``env_reward_key`` (``in_keys`` / ``out_keys``); the penalty comes from a
+    :class:`~dmm_rl.penalty.FailurePenalty` over the env's action space, read once from the parent env's
+    action spec, or from ``action_spec`` (which a buffer's ``"contrastive"`` and ``"potential"`` forms need:
+    every action, the max over actions).
+
     Args:
         memory: the memory to read (shared by reference with the recorder; ``clone()`` keeps sharing it).
         lam: the penalty weight lambda (>= 0).
         shaping: ``"penalty"`` (default), ``"contrastive"``, ``"potential"`` or ``"cost"``.
         gamma: the learner's discount, for ``"potential"`` only.
+        action_spec: the env's action spec (default: the parent env's, in a ``TransformedEnv``).
         observation_key, action_key, reward_key: where ``s_t``, ``a_t`` and the reward live.
         env_reward_key: where the unshaped reward is kept.
         failure_key: the failure mark under ``"next"`` that the ``"cost"`` form reads.
@@ -55,6 +64,7 @@ class DMMReward(Transform):
         *,
         shaping: str = "penalty",
         gamma: float = 0.99,
+        action_spec: TensorSpec | None = None,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
         reward_key: NestedKey = "reward",
@@ -66,12 +76,15 @@ class DMMReward(Transform):
         lam = validation.number(lam, "lam", "DMMReward", ge=0)
         validation.one_of(shaping, "shaping", "DMMReward", SHAPINGS)
         self.gamma = validation.number(gamma, "gamma", "DMMReward", gt=0, le=1)
-        super().__init__(in_keys=[reward_key], out_keys=[reward_key])
+        super().__init__(
+            in_keys=[observation_key, action_key, reward_key], out_keys=[reward_key, env_reward_key]
+        )
         self.memory = memory
         self.register_buffer("lam", torch.tensor(lam))
         self.shaping = shaping
         self.form = make_shaping(shaping, self.gamma)
-        self.cache = ReplayPenaltyCache(memory)
+        self.action_space = None if action_spec is None else ActionSpace.of(action_spec)
+        self._penalty: FailurePenalty | None = None
         self.observation_key = observation_key
         self.action_key = action_key
         self.reward_key = reward_key
@@ -89,22 +102,33 @@ class DMMReward(Transform):
         the ``"potential"`` form only)."""
         return self._shaped(states, actions, reward, next_states, cached=None)
 
+    @property
+    def penalty(self) -> FailurePenalty:
+        """The penalty over the env's action space: ``action_spec``'s, else the parent env's (read once),
+        else unknown (the taken actions only)."""
+        if self._penalty is None:
+            space = self.action_space
+            if space is None and self.parent is not None:
+                space = ActionSpace.of(self.parent.full_action_spec[self.action_key])
+            self._penalty = FailurePenalty(self.memory, space)
+        return self._penalty
+
     def _queries(self, states, actions, next_states, batch: torch.Size):
+        """The penalty's query of a batch: states ``[n B, state_dim]``, the taken actions (or None), what is
+        asked of them, and ``n``."""
         flat = batch.numel()
         next_flat = None if next_states is None else next_states.reshape(flat, -1)
-        return self.form.queries(states.reshape(flat, -1), actions.reshape(flat, -1), next_flat)
+        states_q, n = self.form.queries(states.reshape(flat, -1), next_flat)
+        kind = self.form.ask(self.penalty)
+        return states_q, actions.reshape(flat, -1) if kind == TAKEN else None, kind, n
 
     def _shaped(self, states, actions, reward, next_states, cached: TensorDictBase | None) -> torch.Tensor:
         batch = reward.shape[: states.ndim - 1]
-        states_q, actions_q, n = self._queries(states, actions, next_states, batch)
-        if isinstance(actions_q, str):  # the max over a continuous action space: no cached partials
-            p = self.memory.max_over_actions(states_q, one_hot=False)[:, None]
-        elif cached is not None:
-            p = self.cache.penalty(cached, states_q, actions_q, n)
-        elif actions_q is None:
-            p = self.memory.penalty_all_actions(states_q)
+        states_q, taken, kind, n = self._queries(states, actions, next_states, batch)
+        if cached is not None:
+            p = replay_cache.read(cached, self.penalty, states_q, taken, kind, n)
         else:
-            p = self.memory.penalty(states_q, actions_q[:, 0])[:, None]
+            p = self.penalty.of(states_q, taken, kind)
         term = self.form.term(p, actions.reshape(batch.numel(), -1), self.lam)
         return reward + term.to(reward.dtype).reshape(batch + (1,) * (reward.ndim - len(batch)))
 
@@ -163,10 +187,8 @@ class DMMReward(Transform):
             return tensordict
         states, actions = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         next_states = tensordict.get(("next", self.observation_key)) if self.form.needs_next_state else None
-        states_q, actions_q, n = self._queries(states, actions, next_states, tensordict.batch_size)
-        if isinstance(actions_q, str):
-            return tensordict
-        return self.cache.store(tensordict, states_q, actions_q, n)
+        states_q, taken, kind, n = self._queries(states, actions, next_states, tensordict.batch_size)
+        return replay_cache.store(tensordict, self.penalty, states_q, taken, kind, n)
 
     def transform_output_spec(self, output_spec: Composite) -> Composite:
         output_spec = output_spec.clone()

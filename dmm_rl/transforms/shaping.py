@@ -1,7 +1,8 @@
 """The forms a :class:`~dmm_rl.DMMReward` can give its reward term, one small strategy each.
 
-A strategy says what it asks the memory (:meth:`Shaping.queries`: ``n`` blocks of states, each with the
-actions to evaluate) and how the answers become the term added to the reward (:meth:`Shaping.term`).
+A strategy says what it asks the penalty (:meth:`Shaping.queries`: ``n`` blocks of states;
+:meth:`Shaping.ask`: of each state, the taken action, every action or the max over actions) and how the
+answers become the term added to the reward (:meth:`Shaping.term`).
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from dmm_rl.greedy import first_max
+from dmm_rl.penalty import TAKEN, FailurePenalty
 
 
 class Shaping:
@@ -18,15 +20,18 @@ class Shaping:
     needs_next_state = False
     reads_flag = False  # the term comes from the transition's failure mark, not from the memory
 
-    def queries(
-        self, states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor | None, int]:
-        """States ``[n B, state_dim]`` and actions ``[n B, K, action_dim]`` (None: every one-hot action) to
-        ask the memory, for flat ``states [B, state_dim]``, ``actions [B, action_dim]``."""
-        return states, actions[:, None, :], 1
+    def queries(self, states: torch.Tensor, next_states: torch.Tensor | None) -> tuple[torch.Tensor, int]:
+        """The states to ask the penalty about, ``[n B, state_dim]`` in ``n`` blocks, for flat ``states
+        [B, state_dim]`` (and ``next_states``)."""
+        return states, 1
+
+    def ask(self, penalty: FailurePenalty) -> str:
+        """What to ask of each state's actions: the taken one (:data:`~dmm_rl.penalty.TAKEN`), every one,
+        or the max over a continuous space (:meth:`FailurePenalty.kind`)."""
+        return TAKEN
 
     def term(self, p: torch.Tensor, actions: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
-        """The reward term ``[B]`` from the memory's answers ``p [n B, K]``."""
+        """The reward term ``[B]`` from the penalty's answers ``p [n B, K]``."""
         return -lam * p[:, 0]
 
 
@@ -36,8 +41,8 @@ class ContrastiveShaping(Shaping):
 
     name = "contrastive"
 
-    def queries(self, states, actions, next_states):
-        return states, None, 1
+    def ask(self, penalty):
+        return penalty.kind(every=True)
 
     def term(self, p, actions, lam):
         n = p.shape[-1]
@@ -50,7 +55,7 @@ class ContrastiveShaping(Shaping):
 class PotentialShaping(Shaping):
     """Potential-based shaping (Ng, Harada & Russell 1999): ``term = gamma * Phi(s_t+1) - Phi(s_t)`` with
     ``Phi(s) = -lam * max_a P(s, a)``: over the one-hot actions, or over a continuous action space (exact
-    for the ``"max"`` aggregate, see :meth:`FailureMemory.max_over_actions`; the others refuse). It
+    for the ``"max"`` aggregate, see :meth:`FailurePenalty.max_over_actions`; the others refuse). It
     telescopes over an episode, so the optimal policy is unchanged and, as ``Phi <= 0``, ending early can
     only cost."""
 
@@ -60,10 +65,13 @@ class PotentialShaping(Shaping):
     def __init__(self, gamma: float) -> None:
         self.gamma = gamma
 
-    def queries(self, states, actions, next_states):
+    def queries(self, states, next_states):
         if next_states is None:
             raise ValueError("DMMReward: the 'potential' shaping needs the next states.")
-        return torch.cat([states, next_states]), None if is_one_hot(actions) else CONTINUOUS, 2
+        return torch.cat([states, next_states]), 2
+
+    def ask(self, penalty):
+        return penalty.kind(every=False)
 
     def term(self, p, actions, lam):
         phi, next_phi = (-lam * p.amax(-1)).chunk(2)
@@ -78,20 +86,11 @@ class CostShaping(Shaping):
     name = "cost"
     reads_flag = True
 
-    def queries(self, states, actions, next_states):
+    def queries(self, states, next_states):
         raise TypeError("DMMReward: the 'cost' shaping reads the failure mark, not the memory.")
 
     def term(self, p, actions, lam):
         return -lam * p.to(lam.dtype)
-
-
-CONTINUOUS = "continuous"  # queries' actions: the max over a continuous action space (not a tensor)
-
-
-def is_one_hot(actions: torch.Tensor) -> bool:
-    """The batch's actions are discrete encodings: every entry 0 or 1, every row with a 1 (a tied greedy
-    row of TorchRL's ``QValueModule`` has two); any other batch is of a continuous action space."""
-    return bool(((actions == 0) | (actions == 1)).all() and actions.any(-1).all())
 
 
 SHAPINGS = ("penalty", "contrastive", "potential", "cost")
