@@ -207,4 +207,7 @@ def test_the_transforms_declare_what_they_read_and_write():
     assert reward.in_keys == ["observation", "action", "reward"]
     assert reward.out_keys == ["reward", "env_reward"]
     assert FailureRecorder(memory).in_keys == ["observation", "action"]
-    assert FailureRecorder(memory).out_keys == ["failure"] and FailureRecorder(None, flag_key=None).out_keys == []
+    assert (
+        FailureRecorder(memory).out_keys == ["failure"]
+        and FailureRecorder(None, flag_key=None).out_keys == []
+    )
