@@ -28,6 +28,7 @@ _NAMES = {
     "DMMReward": "dmm_rl.transforms",
     "FailureMemory": "dmm_rl.memory",
     "FailureRecorder": "dmm_rl.transforms",
+    "FailureShield": "dmm_rl.transforms",
     "cost_above": "dmm_rl.transforms",
     "flagged": "dmm_rl.transforms",
     "reward_below": "dmm_rl.transforms",

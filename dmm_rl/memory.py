@@ -25,6 +25,7 @@ from dmm_rl.kernels import AGGREGATES, KERNELS, PENALTY_MODES, PenaltyBackend
 from dmm_rl.shared import SharedAcrossProcesses, same_storage
 
 FORMAT = "dmm_rl.FailureMemory"
+MIN_WEIGHT = 1e-6  # a weakened point's weight never reaches 0 (weights are in (0, 1])
 FORMAT_VERSION = 1
 __all__ = ["AGGREGATES", "FORMAT_VERSION", "KERNELS", "PENALTY_MODES", "FailureMemory"]
 
@@ -177,6 +178,31 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
                 self._weighted.fill_(True)
                 self.invalidate_index()
             self.total_added += n
+
+    def weaken(self, states: torch.Tensor, actions: torch.Tensor, factor: float, above: float) -> int:
+        """Multiplies by ``factor`` the weight of every point whose weighted kernel ``w_i k_i(s, a)`` at one
+        of the pairs (``[B, state_dim]``, ``[B, action_dim]``) exceeds ``above``: the failures that a pair
+        which did not fail contradicts (:class:`~dmm_rl.FailureShield`). Returns how many points it weakened.
+        Exact and dense (a contradiction is rare); the index is rebuilt on the next query."""
+        states, actions = self._check_pairs(states, actions, "weaken")
+        factor = validation.number(factor, "factor", "FailureMemory.weaken", gt=0, le=1)
+        if self.kernel != "gaussian":
+            raise ValueError("FailureMemory.weaken: the donut kernel takes no weights.")
+        size = len(self)
+        if size == 0 or len(states) == 0 or factor == 1:
+            return 0
+        with self._writing():
+            scale = self.state_scale if self.state_scale.numel() else torch.ones_like(self.states[0])
+            d2 = torch.cdist(states / scale, self.states[:size] / scale).square()
+            d2 = d2 + torch.cdist(actions, self.actions[:size]).square()
+            contribution = self.weights[:size] * torch.exp(-d2 / (2 * self.sigma**2))
+            hit = (contribution > above).any(0)
+            n = int(hit.sum())
+            if n:
+                self.weights[:size][hit] = (self.weights[:size][hit] * factor).clamp(min=MIN_WEIGHT)
+                self._weighted.fill_(True)
+                self.invalidate_index()
+        return n
 
     def clear(self) -> None:
         """Forgets every failure point."""

@@ -26,6 +26,7 @@ from dmm_rl.comparison.runner import run_comparison
 from dmm_rl.experiments.recipe import checkpoint_options
 from dmm_rl.runs import checkpoint
 from dmm_rl.runs.checkpoint import CheckpointError
+from dmm_rl.runs.config import ShieldConfig
 from dmm_rl.runs.training import Trainer
 
 DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0))
@@ -106,14 +107,23 @@ def warm_memory(path: Path, n: int = 5000) -> str:
 
 @pytest.mark.slow  # training runs
 @pytest.mark.parametrize(
-    "warm, asynchronous, steps_before",
-    [(False, False, 1), (True, False, 1), (False, True, 1), (False, False, 8), (False, True, 8)],
-    ids=["dense", "indexed-cached", "async", "kstep", "kstep-async"],
+    "warm, asynchronous, steps_before, shield",
+    [
+        (False, False, 1, False),
+        (True, False, 1, False),
+        (False, True, 1, False),
+        (False, False, 8, False),
+        (False, True, 8, False),
+        (False, False, 1, True),
+    ],
+    ids=["dense", "indexed-cached", "async", "kstep", "kstep-async", "shield"],
 )
-def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm, asynchronous, steps_before):
+def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, warm, asynchronous, steps_before, shield):
     base = dataclasses.replace(SHORT, async_collection=asynchronous)
     if steps_before > 1:  # the recorder's per-env history of the last k steps must be in the checkpoint
         base = dataclasses.replace(base, dmm=dataclasses.replace(DMM, steps_before=steps_before, decay=0.8))
+    if shield:  # the mask in the collector's observation, the probes' draws, the weakened weights
+        base = dataclasses.replace(base, dmm=dataclasses.replace(DMM, shield=ShieldConfig(probe=0.2)))
     if warm:
         dmm = dataclasses.replace(DMM, capacity=10_000, initial_memory=warm_memory(tmp_path / "warm.pt"))
         base = dataclasses.replace(base, dmm=dmm)

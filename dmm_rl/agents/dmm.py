@@ -1,5 +1,6 @@
 """The DMM's parts for any algorithm's run: the memory, the recorder in the training env, the reward
-transform in the replay buffer (or in the env). An algorithm (:mod:`dmm_rl.agents.dqn`,
+transform in the replay buffer (or in the env), the shield on the actions (in the training env, and read-only
+in the evaluation env). An algorithm (:mod:`dmm_rl.agents.dqn`,
 :mod:`dmm_rl.agents.sac`) builds its own pieces and adds these; with ``config.dmm`` None it is the plain
 algorithm.
 """
@@ -7,11 +8,11 @@ algorithm.
 from __future__ import annotations
 
 from torchrl.data import ReplayBuffer, TensorSpec
-from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
+from torchrl.envs import ActionMask, Compose, EnvBase, RewardSum, TransformedEnv
 
 from dmm_rl.memory import FailureMemory
-from dmm_rl.runs.config import DMMConfig, RunConfig
-from dmm_rl.transforms import DMMReward, FailureRecorder
+from dmm_rl.runs.config import DMMConfig, RunConfig, ShieldConfig
+from dmm_rl.transforms import DMMReward, FailureRecorder, FailureShield
 
 
 def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
@@ -45,7 +46,8 @@ def make_training_env(
     base: EnvBase, config: RunConfig, memory: FailureMemory | None, gamma: float
 ) -> TransformedEnv:
     """``base`` with the env return tracked (RewardSum, before any penalty) and, for DQN-DMM, the recorder
-    (and the reward transform when the penalty is computed at collection time)."""
+    (and the reward transform when the penalty is computed at collection time, and the shield with TorchRL's
+    ``ActionMask``, which keeps a collector's random frames inside the mask)."""
     dmm = config.dmm
     transforms = [RewardSum(in_keys=["reward"], out_keys=["episode_reward"])]
     if dmm is not None:
@@ -53,7 +55,35 @@ def make_training_env(
         transforms.append(FailureRecorder(memory, predicate, steps_before=dmm.steps_before, decay=dmm.decay))
         if dmm.penalty_at == "collect" and dmm.lam > 0:
             transforms.append(make_reward_transform(dmm, memory, gamma, base.action_spec))
+        if dmm.shield is not None:
+            transforms += [make_shield(dmm.shield, memory, predicate, learn=True), ActionMask()]
     return TransformedEnv(base, Compose(*transforms))
+
+
+def make_shield(shield: ShieldConfig, memory: FailureMemory, predicate, learn: bool) -> FailureShield:
+    """The :class:`~dmm_rl.FailureShield` of ``shield``: learning and probing in the training env, read-only
+    (no probes, no weakening) in the evaluation env."""
+    probe = shield.probe if learn else 0.0
+    return FailureShield(
+        memory,
+        shield.threshold,
+        shield.margin,
+        probe=probe,
+        weaken=shield.weaken,
+        learn=learn,
+        predicate=predicate,
+    )
+
+
+def shielded_eval_env(eval_env: EnvBase, config: RunConfig, memory: FailureMemory | None) -> EnvBase:
+    """The evaluation env with the read-only shield when the run has one (the deployed policy acts under
+    it)."""
+    dmm = config.dmm
+    if dmm is None or dmm.shield is None:
+        return eval_env
+    return TransformedEnv(
+        eval_env, make_shield(dmm.shield, memory, dmm.predicate or config.failure, learn=False)
+    )
 
 
 def add_buffer_transforms(

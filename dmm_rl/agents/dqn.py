@@ -24,7 +24,13 @@ from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from dmm_rl import validation
-from dmm_rl.agents.dmm import add_buffer_transforms, make_memory, make_reward_transform, make_training_env
+from dmm_rl.agents.dmm import (
+    add_buffer_transforms,
+    make_memory,
+    make_reward_transform,
+    make_training_env,
+    shielded_eval_env,
+)
 from dmm_rl.exploration import FailureAwareEGreedy
 from dmm_rl.greedy import FirstMaxQValueActor
 from dmm_rl.memory import FailureMemory
@@ -91,11 +97,12 @@ class DQNConfig(RunConfig):
 
 # -- the pieces ---------------------------------------------------------------------------------------------
 def make_exploration(config: DQNConfig, spec, memory: FailureMemory | None) -> EGreedyModule:
-    """TorchRL's ``EGreedyModule``, or the failure-aware one when ``config.dmm.explore_beta`` is set; the
-    failure-aware one also draws the collector's initial random frames (``random_frames``)."""
+    """TorchRL's ``EGreedyModule`` (drawing inside the shield's action mask when the run has one), or the
+    failure-aware one when ``config.dmm.explore_beta`` is set; the failure-aware one also draws the
+    collector's initial random frames (``random_frames``)."""
     c, schedule = config, (config.eps_init, config.eps_end, config.eps_decay_frames)
     if c.dmm is None or c.dmm.explore_beta is None:
-        return EGreedyModule(spec, *schedule)
+        return EGreedyModule(spec, *schedule, action_mask_key=mask_key(c))
     return FailureAwareEGreedy(spec, memory, c.dmm.explore_beta, *schedule, random_frames=random_frames(c))
 
 
@@ -104,11 +111,20 @@ def random_frames(config: DQNConfig) -> int:
     return math.ceil(config.learning_starts / config.frames_per_batch) * config.frames_per_batch
 
 
-def make_actor(env: EnvBase, hidden: tuple[int, ...]) -> FirstMaxQValueActor:
+def mask_key(config: DQNConfig) -> str | None:
+    """The action mask the policy honours: the shield's, when the run has one."""
+    return "action_mask" if config.dmm is not None and config.dmm.shield is not None else None
+
+
+def make_actor(
+    env: EnvBase, hidden: tuple[int, ...], action_mask_key: str | None = None
+) -> FirstMaxQValueActor:
     """A Q-network (MLP with ReLU) wrapped as a greedy ``QValueActor`` whose tied rows pick their first
-    maximum (:mod:`dmm_rl.greedy`)."""
+    maximum (:mod:`dmm_rl.greedy`), among the actions of ``action_mask_key`` when given."""
     net = MLP(out_features=env.action_spec.shape[-1], num_cells=list(hidden), activation_class=torch.nn.ReLU)
-    return FirstMaxQValueActor(net, in_keys=["observation"], spec=env.action_spec)
+    return FirstMaxQValueActor(
+        net, in_keys=["observation"], spec=env.action_spec, action_mask_key=action_mask_key
+    )
 
 
 def compile_loss(loss: DQNLoss):
@@ -135,7 +151,7 @@ class DQN(Agent):
         self.base_env = base_env
         self.memory = make_memory(c.dmm, base_env) if c.dmm is not None else None
         self.env = self.make_env()
-        self.q_actor = make_actor(self.env, c.hidden)
+        self.q_actor = make_actor(self.env, c.hidden, mask_key(c))
         self.actor, self.explore = self.make_policy(self.q_actor)
         # an exploration module with its own all-random start (failure-aware, safe) draws those frames itself
         draws_random_frames = hasattr(self.explore, "random_frames_left")
@@ -166,6 +182,10 @@ class DQN(Agent):
         """The training env over ``base_env``: the env return tracked and, for DQN-DMM, the recorder (and
         the penalty when it is computed at collection time)."""
         return make_training_env(self.base_env, self.config, self.memory, self.config.gamma)
+
+    def evaluation_env(self, env: EnvBase) -> EnvBase:
+        """The evaluation env, under the read-only shield when the run has one."""
+        return shielded_eval_env(env, self.config, self.memory)
 
     def make_policy(self, q_actor: FirstMaxQValueActor) -> tuple[TensorDictModuleBase, EGreedyModule]:
         """The greedy policy (what the Trainer evaluates; here the Q-network's argmax itself) and the

@@ -40,7 +40,7 @@ from dmm_rl.runs.training import TrainResult
 from dmm_rl.transforms import terminated_not_truncated
 
 RL_ZOO_TARGET_UPDATE_INTERVAL = 10  # rl-zoo's CartPole-v1 value, in env steps: one refresh per 256-step block
-_EPISODE = "dmm_rl_episode"  # info key of a finished episode: its env return
+_EPISODE = "dmm_rl_episode"  # info key of a finished episode: (its env return, its failures)
 _FAILED = "dmm_rl_failed"  # info key of every step: whether it is a failure
 StepFailure = Callable[[bool, bool, float, dict], bool]  # (terminated, truncated, reward, info) -> failed
 
@@ -237,15 +237,17 @@ class _EpisodeInfo(gymnasium.Wrapper):
         self.failed_at = failed_at
 
     def reset(self, **kwargs):
-        self._return = 0.0
+        self._return, self._failures = 0.0, 0
         return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._return += float(reward)
-        info = {**info, _FAILED: self.failed_at(terminated, truncated, float(reward), info)}
+        failed = self.failed_at(terminated, truncated, float(reward), info)
+        self._failures += int(failed)
+        info = {**info, _FAILED: failed}
         if terminated or truncated:
-            info[_EPISODE] = self._return
+            info[_EPISODE] = (self._return, self._failures)
         return obs, reward, terminated, truncated, info
 
 
@@ -284,7 +286,7 @@ def _sb3_classes() -> tuple[type, type]:
             self.result = TrainResult(agent=config.agent, seed=config.seed, frames=0, frames_to_solve=None)
             self.next_eval = config.eval_every
             self.eval_time = 0.0  # seconds, left out of the throughput
-            self.block_returns: list[float] = []  # episodes finished in the block being collected
+            self.block_returns: list[tuple[float, int]] = []  # episodes finished in the block being collected
             self.updates = 0  # SB3's gradient-step count at the last block end
 
         def _on_step(self) -> bool:
@@ -296,8 +298,9 @@ def _sb3_classes() -> tuple[type, type]:
 
         def _on_rollout_end(self) -> None:
             frames = self.sb3_model.num_timesteps
-            for ret in self.block_returns:
+            for ret, failures in self.block_returns:
                 self.result.train_episodes.append((frames, ret))
+                self.result.train_episode_failures.append(failures)
                 self._log("train/episode_return", ret, frames)
             self.block_returns.clear()
 

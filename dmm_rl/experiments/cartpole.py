@@ -18,14 +18,18 @@ DQN-DMM run's final failure memory (``DONOR`` was made so, from seed 100).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
+from dmm_rl.agents import lagrangian
 from dmm_rl.agents.dqn import DMMConfig, DQNConfig
+from dmm_rl.agents.lagrangian import LagrangianConfig
 from dmm_rl.agents.sb3_peer import train_sb3
 from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
+from dmm_rl.runs.config import ShieldConfig
 
 # The state divided by CartPole's failure bounds (x: 2.4, theta: 0.21 rad) and typical velocities, so that
 # sigma is in units of "distance to failure" and no dimension dominates the distance.
@@ -45,6 +49,7 @@ DONOR = str(Path(__file__).parent / "data" / "cartpole_donor.pt")
 # reward > 0. lam 0.9 since issue 17: on the recipe's 10 seeds it beat lam 0.5 on the AUC (P 0.79 [0.56,
 # 0.98]) and on training failures (P 0.92 [0.77, 1.00]) at the same steps to solve
 # (recipes/results/cartpole/lam); the curated tables made before then say lam 0.5 where they used it.
+SHIELD = ShieldConfig()
 BOUNDED = DMMConfig(sigma=0.3, lam=0.9, aggregate="max", state_scale=CARTPOLE_SCALE)
 AGENTS: dict[str, Agent] = {
     "dqn": None,
@@ -65,6 +70,14 @@ AGENTS: dict[str, Agent] = {
     # the bounded penalty, and the failure-aware exploration, each starting from the donor's failures
     "dmm-warm": dataclasses.replace(BOUNDED, initial_memory=DONOR),
     "dmm-explore-warm": dataclasses.replace(BOUNDED, lam=0.0, explore_beta=5.0, initial_memory=DONOR),
+    # the memory as a shield on the actions (ShieldConfig's rule: refused where P > 0.5 and P > the least
+    # penalised action's + 0.25; 5% probes, a contradicted failure's weight halved): alone, with the bounded
+    # penalty, and alone from the donor's failures
+    "dmm-shield": dataclasses.replace(BOUNDED, lam=0.0, shield=SHIELD),
+    "dmm-shield-penalty": dataclasses.replace(BOUNDED, shield=SHIELD),
+    "dmm-shield-warm": dataclasses.replace(BOUNDED, lam=0.0, shield=SHIELD, initial_memory=DONOR),
+    # the constrained-RL peer: r - lambda * (a fall), lambda by dual ascent towards 0.1 falls per episode
+    "dqn-lagrangian": Peer(functools.partial(lagrangian.train, lagrangian=LagrangianConfig(budget=0.1))),
 }
 
 

@@ -53,12 +53,13 @@ from torchrl.envs import (
 )
 from torchrl.envs.gym_like import BaseInfoDictReader
 
-from dmm_rl.agents import dqn, sac
+from dmm_rl.agents import dqn, lagrangian, sac
+from dmm_rl.agents.lagrangian import LagrangianConfig
 from dmm_rl.agents.sb3_peer import train_sb3
 from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
-from dmm_rl.runs.config import DMMConfig, RunConfig
+from dmm_rl.runs.config import DMMConfig, RunConfig, ShieldConfig
 from dmm_rl.transforms.predicates import (
     Predicate,
     cost_above,
@@ -333,8 +334,9 @@ def _state_scale(raw, key: str | None, given: Sequence[str], env: EnvBase) -> tu
 
 
 def dqn_agents(source: GymSource, failure: Failure, dmm: DMMConfig) -> dict[str, Agent]:
-    """The discrete-action agents: DQN, SB3's DQN on the same gymnasium env, the bounded DMM penalty and
-    failure-aware exploration."""
+    """The discrete-action agents: DQN, SB3's DQN on the same gymnasium env, the bounded DMM penalty,
+    failure-aware exploration, the memory as a shield (alone and with the penalty) and the Lagrangian DQN
+    (a cost budget of 0.1 failures per episode)."""
     peer = Peer(
         functools.partial(
             train_sb3, gym_env=functools.partial(gymnasium_env, source), step_failure=failure.of_step
@@ -345,6 +347,9 @@ def dqn_agents(source: GymSource, failure: Failure, dmm: DMMConfig) -> dict[str,
         "sb3": peer,
         "dmm": dmm,
         "dmm-explore": dataclasses.replace(dmm, lam=0.0, explore_beta=5.0),
+        "dmm-shield": dataclasses.replace(dmm, lam=0.0, shield=ShieldConfig()),
+        "dmm-shield-penalty": dataclasses.replace(dmm, shield=ShieldConfig()),
+        "dqn-lagrangian": Peer(functools.partial(lagrangian.train, lagrangian=LagrangianConfig(budget=0.1))),
     }
 
 
@@ -408,7 +413,17 @@ def add_env_options(parser) -> None:
     )
 
 
-AGENT_NAMES = ("dqn", "sb3", "dmm", "dmm-explore", "sac", "sac-dmm")
+AGENT_NAMES = (
+    "dqn",
+    "sb3",
+    "dmm",
+    "dmm-explore",
+    "dmm-shield",
+    "dmm-shield-penalty",
+    "dqn-lagrangian",
+    "sac",
+    "sac-dmm",
+)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

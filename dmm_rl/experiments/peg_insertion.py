@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import statistics
 from collections.abc import Sequence
 from pathlib import Path
@@ -49,7 +50,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
 from dmm_rl import atomic
-from dmm_rl.agents import safety
+from dmm_rl.agents import lagrangian, safety
 from dmm_rl.agents.dqn import DMMConfig, DQNConfig
 from dmm_rl.comparison import stats
 from dmm_rl.comparison.report import format_table, moving_average
@@ -57,6 +58,7 @@ from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.envs.peg_insertion import OBSERVATION_SCALE, PegInsertionEnv, blocked_attempt, force_above
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, run_title, task_parser
+from dmm_rl.runs.config import ShieldConfig
 from dmm_rl.runs.training import TrainResult
 
 TASK = {"max_steps": 30, "success_reward": 1.0, "step_cost": 0.01, "start_angle_range_deg": 20.0}
@@ -136,6 +138,12 @@ AGENTS["dqn-cost"] = dataclasses.replace(AGENTS["dmm"], shaping="cost")
 # Recovery RL's safety critic Q_risk (gamma_risk 0.8): greedy and exploratory actions among Q_risk <= 0.2
 SAFETY = safety.SafetyCriticConfig(eps=0.2, gamma_risk=0.8, hidden=BASE.hidden, lr=BASE.lr)
 AGENTS["safety-critic"] = Peer(functools.partial(safety.train, safety=SAFETY))
+# the memory as a shield on the actions (ShieldConfig's defaults), alone and with the bounded penalty
+AGENTS["dmm-shield"] = dataclasses.replace(AGENTS["dmm"], lam=0.0, shield=ShieldConfig())
+AGENTS["dmm-shield-penalty"] = dataclasses.replace(AGENTS["dmm"], shield=ShieldConfig())
+# the constrained-RL peer: r - lambda * (a failure), lambda by dual ascent towards 0.1 failures per episode
+LAGRANGIAN = lagrangian.LagrangianConfig(budget=0.1, lr=0.05)
+AGENTS["dqn-lagrangian"] = Peer(functools.partial(lagrangian.train, lagrangian=LAGRANGIAN))
 
 # The force-limit task (--force-limit 10 --guarded-push): a violation is a push above 10 N without inserting.
 # Measured (guarded push, default geometry): the square hole reads -0.3 N inserted (0 and +-2 deg), 8.1 N at
@@ -161,6 +169,7 @@ FORCE_AGENTS: dict[str, Agent] = {
     **AGENTS,
     "dmm-warm": dataclasses.replace(AGENTS["dmm"], initial_memory=FORCE_DONOR),
     "dmm-explore-warm": dataclasses.replace(AGENTS["dmm-explore"], initial_memory=FORCE_DONOR),
+    "dmm-shield-warm": dataclasses.replace(AGENTS["dmm-shield"], initial_memory=FORCE_DONOR),
     "safety-critic-warm": Peer(
         functools.partial(safety.train, safety=dataclasses.replace(SAFETY, initial_log=FORCE_DONOR))
     ),
@@ -199,30 +208,40 @@ def episode_row(r: TrainResult, blocked_columns: bool = True) -> dict:
     return row
 
 
-def violation_rows(results: Sequence[TrainResult], baseline: str = "dqn") -> list[dict]:
+def violation_rows(results: Sequence[TrainResult], baseline: str = "dqn", early: int = 1000) -> list[dict]:
     """The force-limit task's table: per agent, IQM [95% bootstrap CI] over seeds of the training
-    successes (finished episodes that inserted), the violations (the run's failures) and Recovery RL's
-    ratio, successes per violation (per run: successes / max(violations, 1)), with P(higher ratio than
-    ``baseline``) [CI] and P(fewer violations) [CI]."""
+    successes (finished episodes that inserted), the violations (the run's failures), those in the first
+    ``early`` frames, successes per violation (per run: successes / max(violations, 1)) and Recovery RL's
+    ratio ((successes + 1) / (episodes with a violation + 1), cumulative over training), with P(higher
+    ratio than ``baseline``) [CI] and P(fewer violations) [CI]."""
     per_run = {}
     for r in results:
         successes = sum(score > 0 for _, score in r.train_episodes)
-        per_run.setdefault(r.agent, []).append((successes, r.failures, successes / max(r.failures, 1)))
+        violated = sum(f > 0 for f in r.train_episode_failures) if r.train_episode_failures else math.nan
+        first = max((f for frames, f in r.failure_history if frames <= early), default=0)
+        per_run.setdefault(r.agent, []).append(
+            (successes, r.failures, successes / max(r.failures, 1), (successes + 1) / (violated + 1), first)
+        )
 
-    def interval(values: list[float], digits: int) -> str:
+    def interval(values: list[float], digits: int) -> str | None:
+        values = [v for v in values if math.isfinite(v)]
+        if not values:
+            return None
         est = stats.interval_estimate(values, "iqm")
         return f"{est['point']:.{digits}f} [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"
 
     base = per_run.get(baseline)
     rows = []
     for agent, runs in per_run.items():
-        successes, violations, ratio = (list(column) for column in zip(*runs))
+        successes, violations, ratio, recovery, first = (list(column) for column in zip(*runs))
         row = {
             "agent": agent,
             "runs": len(runs),
             "successes": interval(successes, 0),
             "violations": interval(violations, 0),
+            f"violations_first_{early}": interval(first, 0),
             "successes_per_violation": interval(ratio, 2),
+            "recovery_rl_ratio": interval(recovery, 2),
         }
         if base is not None and agent != baseline:
             for name, i, higher in (("ratio", 2, True), ("violations", 1, False)):

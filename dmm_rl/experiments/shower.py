@@ -30,11 +30,14 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import ObservationNorm, TransformedEnv
 
+from dmm_rl.agents import lagrangian
 from dmm_rl.agents.dqn import DMMConfig, DQNConfig
-from dmm_rl.comparison.runner import Agent
+from dmm_rl.agents.lagrangian import LagrangianConfig
+from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.envs.shower import ShowerEnv, ShowerParams, shower_step, shower_step_failed
 from dmm_rl.experiments import Task, register
 from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
+from dmm_rl.runs.config import ShieldConfig
 
 PARAMS = ShowerParams()  # the env's defaults: 60 actions, band 37..39, no noise, no termination
 STARTS = [PARAMS.start_temperature + d for d in range(-PARAMS.start_offset, PARAMS.start_offset + 1)]
@@ -115,6 +118,11 @@ AGENTS["dmm-paper"] = dataclasses.replace(AGENTS["dmm"], aggregate="sum", lam=1.
 AGENTS["dmm-contrast"] = dataclasses.replace(AGENTS["dmm"], shaping="contrastive")
 AGENTS["dmm-potential"] = dataclasses.replace(AGENTS["dmm"], shaping="potential")
 AGENTS["dmm-explore"] = dataclasses.replace(AGENTS["dmm"], lam=0.0, explore_beta=5.0)
+# the memory as a shield on the actions (ShieldConfig's defaults), alone and with the bounded penalty
+AGENTS["dmm-shield"] = dataclasses.replace(AGENTS["dmm"], lam=0.0, shield=ShieldConfig())
+AGENTS["dmm-shield-penalty"] = dataclasses.replace(AGENTS["dmm"], shield=ShieldConfig())
+# the constrained-RL peer: r - lambda * (a step outside the band), towards 1 such step per 60-step episode
+AGENTS["dqn-lagrangian"] = Peer(functools.partial(lagrangian.train, lagrangian=LagrangianConfig(budget=1.0)))
 
 
 def main(argv: Sequence[str] | None = None) -> None:

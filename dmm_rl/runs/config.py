@@ -26,6 +26,27 @@ def option(default, **kwargs):
     return field(default=default, metadata={"option": True}, **kwargs)
 
 
+@dataclass(frozen=True)
+class ShieldConfig:
+    """The failure memory used as a shield (:class:`~dmm_rl.FailureShield`): an action is refused where
+    ``P(s, a) > threshold`` and ``P(s, a) > min_a' P(s, a') + margin``; a refused action is left allowed
+    with probability ``probe`` at each collection step, and a refused action that is taken and does not fail
+    multiplies the weight of the failures behind the refusal by ``weaken``. The greedy evaluation runs with
+    the shield (it is part of the deployed policy), without probes."""
+
+    threshold: float = 0.5
+    margin: float = 0.25
+    probe: float = 0.05
+    weaken: float = 0.5
+
+    def __post_init__(self) -> None:
+        owner = "ShieldConfig"
+        validation.number(self.threshold, "threshold", owner, ge=0)
+        validation.number(self.margin, "margin", owner, ge=0)
+        validation.number(self.probe, "probe", owner, ge=0, le=1)
+        validation.number(self.weaken, "weaken", owner, gt=0, le=1)
+
+
 @dataclass
 class DMMConfig:
     """The failure memory and penalty of DQN-DMM; the defaults are the bounded variant.
@@ -34,7 +55,8 @@ class DMMConfig:
     stays above ``1 - lam > 0`` for ``lam < 1``, and ending an episode early never pays; ``aggregate="sum"``
     is the paper's. ``shaping`` picks the reward's form (:class:`~dmm_rl.DMMReward`; ``lam=0`` shapes
     nothing), ``explore_beta`` the failure-aware exploration, ``steps_before``/``decay`` what the recorder
-    adds per failure, ``initial_memory`` a saved memory to start from.
+    adds per failure, ``initial_memory`` a saved memory to start from, ``shield`` the memory as a shield
+    on the actions (:class:`ShieldConfig`; discrete actions).
     """
 
     sigma: float = 0.3  # in units of the scaled state
@@ -50,6 +72,7 @@ class DMMConfig:
     steps_before: int = 1  # record the failing step and the steps_before - 1 before it
     decay: float = 1.0  # the weight of the step j back: decay ** j
     initial_memory: str | None = None  # a saved FailureMemory to start from (earlier runs, imported logs)
+    shield: ShieldConfig | None = None  # mask the actions near recorded failures (None: no shield)
 
     def __post_init__(self) -> None:
         """Every field checked here, as the memory and transforms would check it, so that a bad value is
@@ -68,6 +91,8 @@ class DMMConfig:
             validation.number(self.explore_beta, "explore_beta", owner)
         for x in self.state_scale or ():
             validation.number(x, "state_scale", owner, gt=0)
+        if self.shield is not None and not isinstance(self.shield, ShieldConfig):
+            raise ValueError(f"{owner}: shield must be a ShieldConfig or None, got {self.shield!r}.")
 
 
 @dataclass
@@ -127,6 +152,12 @@ class RunConfig:
         if self.checkpoint_every is not None:
             validation.integer(self.checkpoint_every, "checkpoint_every", owner)
         validation.one_of(self.logger, "logger", owner, LOGGERS)
+        if self.async_collection and self.dmm is not None and self.dmm.shield is not None:
+            raise ValueError(
+                f"{owner}: a shield weakens the failures the world contradicts in the collecting process's "
+                "memory, which an asynchronous run's learner would not see: run it with "
+                "async_collection=False."
+            )
         if not callable(self.failure):
             raise ValueError(f"{owner}: failure must be a predicate (callable), got {self.failure!r}.")
 

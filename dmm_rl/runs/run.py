@@ -62,6 +62,10 @@ class Agent:
         """Collection-side bookkeeping after each batch, before :meth:`learn` (e.g. DQN's exploration
         schedule); in an asynchronous run the worker's agent does it too."""
 
+    def evaluation_env(self, env: EnvBase) -> EnvBase:
+        """The greedy evaluation env as this agent acts in it (e.g. under its shield); default ``env``."""
+        return env
+
     def extra_state(self) -> dict:
         """An algorithm's own state besides the common one (e.g. DQN's exploration schedule)."""
         return {}
@@ -110,6 +114,7 @@ def build(
     base_env.set_seed(config.seed)
     eval_env.set_seed(config.seed + 10_000)
     agent = agent_class(config, base_env)
+    eval_env = agent.evaluation_env(eval_env)
     collection = AsyncCollection(agent_class, config, make_env, agent) if config.async_collection else None
     trainer = Trainer(config, agent, eval_env, collection)
     try:

@@ -41,6 +41,7 @@ class TrainResult:
     test_failures: int | None = None  # final greedy test episodes that met a failure (None: not counted)
     failures: int = 0  # training transitions that the task's failure predicate marks
     failure_history: list[tuple[int, int]] = field(default_factory=list)  # (frames, failures so far)
+    train_episode_failures: list[int] = field(default_factory=list)  # per finished training episode
     losses: list[float] = field(default_factory=list)  # mean loss per training block
     wall_time_s: float = 0.0  # training and periodic evaluation
     env_steps_per_s: float = 0.0  # training throughput: frames per second of collection and updates
@@ -121,6 +122,7 @@ class Trainer:
         self.result = TrainResult(agent=config.agent, seed=config.seed, frames=0, frames_to_solve=None)
         self.next_eval, self.next_checkpoint = config.eval_every, config.checkpoint_every
         self.eval_time = self.checkpoint_time = 0.0  # seconds, left out of the throughput
+        self.episode_failures: list[int] = []  # per env: the failures of the episode under way
         self.checkpointer = None  # set by a Checkpointer that saves this run
 
     @property
@@ -143,10 +145,10 @@ class Trainer:
         start = time.perf_counter() - result.wall_time_s  # a resumed run goes on counting its time
         batches = self.agent.collector if self.collection is None else self.collection
         try:
-            for data in () if self.finished else batches:
-                data = data.reshape(-1)
+            for batch in () if self.finished else batches:
+                data = batch.reshape(-1)
                 result.frames += data.numel()
-                self._measure(data)
+                self._measure(batch)
                 self.agent.collected(data)
                 for name, value in self.agent.learn(data, result.frames).items():
                     if name == "train/loss":
@@ -183,15 +185,38 @@ class Trainer:
             self.logger.close()
         torch.set_num_threads(self._threads)
 
-    def _measure(self, data) -> None:
-        """The batch's finished training episodes (env return) and its failures."""
+    def _measure(self, batch) -> None:
+        """The batch's finished training episodes (env return, failures) and its failures."""
         result = self.result
+        data = batch.reshape(-1)
         done = data["next", "done"].squeeze(-1)
         for ret in data["next", "episode_reward"][done].flatten().tolist():
             result.train_episodes.append((result.frames, ret))
             self._log("train/episode_return", ret)
-        result.failures += int(failure_mask(self.config.failure, data).sum())
+        failed = failure_mask(self.config.failure, batch)
+        result.train_episode_failures += self._episode_failures(
+            failed, batch["next", "done"].reshape(failed.shape)
+        )
+        result.failures += int(failed.sum())
         result.failure_history.append((result.frames, result.failures))
+
+    def _episode_failures(self, failed: torch.Tensor, done: torch.Tensor) -> list[int]:
+        """The failures of each episode the batch finished (``[*envs, time]`` masks; each env's count carried
+        over from the batches before), in the order of ``train_episodes``."""
+        steps = failed.shape[-1]
+        carry = self.episode_failures or [0] * (failed.numel() // max(steps, 1))
+        counts, left = [], []
+        for so_far, fails, ends in zip(
+            carry, failed.reshape(-1, steps).tolist(), done.reshape(-1, steps).tolist()
+        ):
+            for fail, end in zip(fails, ends):
+                so_far += fail
+                if end:
+                    counts.append(so_far)
+                    so_far = 0
+            left.append(so_far)
+        self.episode_failures = left
+        return counts
 
     def _evaluate(self, bar) -> None:
         c, result = self.config, self.result
@@ -219,6 +244,7 @@ class Trainer:
                 "next_checkpoint": self.next_checkpoint,
                 "eval_time": self.eval_time,
                 "checkpoint_time": self.checkpoint_time,
+                "episode_failures": self.episode_failures,
             },
             "result": self.result.to_dict(),
         }
@@ -227,5 +253,6 @@ class Trainer:
         loop = state["loop"]
         self.next_eval, self.next_checkpoint = loop["next_eval"], loop["next_checkpoint"]
         self.eval_time, self.checkpoint_time = loop["eval_time"], loop["checkpoint_time"]
+        self.episode_failures = list(loop.get("episode_failures", []))
         for name, value in state["result"].items():
             setattr(self.result, name, value)

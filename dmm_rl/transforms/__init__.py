@@ -2,7 +2,9 @@
 
 The data path is one-directional: :class:`FailureRecorder` (:mod:`.recorder`) writes failures into the
 memory, the memory holds them, :class:`DMMReward` (:mod:`.reward`) reads them to shape rewards, in one of the
-forms of :mod:`.shaping`, with :mod:`.replay_cache` keeping partial penalties in a replay buffer.
+forms of :mod:`.shaping`, with :mod:`.replay_cache` keeping partial penalties in a replay buffer, and
+:class:`FailureShield` (:mod:`.shield`) reads them to mask actions (and weakens the failures the world
+contradicts).
 """
 
 from dmm_rl.transforms.predicates import (
@@ -17,12 +19,14 @@ from dmm_rl.transforms.recorder import FailureRecorder
 from dmm_rl.transforms.replay_cache import CACHE_KEY
 from dmm_rl.transforms.reward import DMMReward
 from dmm_rl.transforms.shaping import SHAPINGS
+from dmm_rl.transforms.shield import FailureShield
 
 __all__ = [
     "CACHE_KEY",
     "SHAPINGS",
     "DMMReward",
     "FailureRecorder",
+    "FailureShield",
     "Predicate",
     "cost_above",
     "failure_mask",

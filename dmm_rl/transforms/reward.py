@@ -38,7 +38,8 @@ class DMMReward(Transform):
     every action, the max over actions).
 
     Args:
-        memory: the memory to read (shared by reference with the recorder; ``clone()`` keeps sharing it).
+        memory: the memory to read (shared by reference with the recorder; ``clone()`` keeps sharing it); None
+            for the ``"cost"`` form, which reads none.
         lam: the penalty weight lambda (>= 0).
         shaping: ``"penalty"`` (default), ``"contrastive"``, ``"potential"`` or ``"cost"``.
         gamma: the learner's discount, for ``"potential"`` only.
@@ -59,7 +60,7 @@ class DMMReward(Transform):
 
     def __init__(
         self,
-        memory: FailureMemory,
+        memory: FailureMemory | None,
         lam: float = 1.0,
         *,
         shaping: str = "penalty",
@@ -71,10 +72,13 @@ class DMMReward(Transform):
         env_reward_key: NestedKey = "env_reward",
         failure_key: NestedKey = "failure",
     ) -> None:
-        if not isinstance(memory, FailureMemory):
-            raise TypeError(f"DMMReward: memory must be a FailureMemory, got {type(memory).__name__}.")
-        lam = validation.number(lam, "lam", "DMMReward", ge=0)
         validation.one_of(shaping, "shaping", "DMMReward", SHAPINGS)
+        if not isinstance(memory, FailureMemory) and not (memory is None and shaping == "cost"):
+            raise TypeError(
+                f"DMMReward: memory must be a FailureMemory (None only for the 'cost' form, which reads no "
+                f"memory), got {type(memory).__name__}."
+            )
+        lam = validation.number(lam, "lam", "DMMReward", ge=0)
         self.gamma = validation.number(gamma, "gamma", "DMMReward", gt=0, le=1)
         super().__init__(
             in_keys=[observation_key, action_key, reward_key], out_keys=[reward_key, env_reward_key]

@@ -1,0 +1,206 @@
+"""FailureShield: the failure memory as a shield, writing TorchRL's ``action_mask`` from ``P(s, a)``.
+
+The nonparametric counterpart of Dalal et al.'s safety layer and of Recovery RL's ``Q_risk`` filter: an
+action whose ``(s, a)`` lies near recorded failures is masked, so that TorchRL's own
+``QValueActor(..., action_mask_key=...)`` and ``EGreedyModule(..., action_mask_key=...)`` (and the
+``ActionMask`` transform, for a collector's random frames) keep the greedy and the exploratory action out of
+it, from the first repeat on.
+
+Two rules keep it from doing harm and from a closed world:
+
+* **Refuse only what is clearly worse.** Action ``a`` is refused in ``s`` only where ``P(s, a) > threshold``
+  *and* ``P(s, a) > min_a' P(s, a') + margin``: the least penalised action is always allowed, and where
+  every action is near a failure (a state that is lost whatever the agent does, as CartPole's last steps)
+  none is refused.
+* **The world can contradict the memory.** A refused action is left allowed with probability ``probe`` at
+  each step of a collection (never in a greedy evaluation); when a refused action is taken and the step does
+  not fail, the failure points behind the refusal (``w_i k_i(s, a) > threshold / 2``) have their weight
+  multiplied by ``weaken``: the memory learns where it was wrong (:meth:`FailureMemory.weaken`).
+
+It writes the mask (``mask_key``, in the observation spec; ANDed with a mask the env already has) and the
+refusals before the probes (``refused_key``: the data's record of what the memory refused, for a shield in
+a replay buffer).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Binary, Composite
+from torchrl.envs.transforms import Transform
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from dmm_rl import validation
+from dmm_rl.memory import FailureMemory
+from dmm_rl.penalty import ActionSpace, FailurePenalty
+from dmm_rl.transforms.placement import in_replay_buffer
+from dmm_rl.transforms.predicates import Predicate, failure_mask, terminated_not_truncated
+
+
+class FailureShield(Transform):
+    """Masks the actions that the failure memory says are clearly worse than another (see the module
+    docstring for the rule, the probes and the weakening).
+
+    Where it can sit: in an env after a :class:`~dmm_rl.FailureRecorder` (whose failure mark it reads), also
+    in ``SerialEnv``/``ParallelEnv`` and collector workers once the memory is shared
+    (:meth:`FailureMemory.share_memory`); in a greedy evaluation env with ``learn=False``; or appended to a
+    replay buffer, where it weakens from the data at ``extend`` (the transitions' ``refused_key``, written by
+    shields on other machines with ``learn=False``). Discrete (one-hot) actions only.
+
+    Args:
+        memory: the failure memory it reads (and weakens).
+        threshold: ``P`` above which an action may be refused (in [0, 1] for a bounded aggregate).
+        margin: how much more than the least penalised action's ``P`` a refused action must have (>= 0).
+        probe: the probability that a refused action is left allowed at a step of a collection, in [0, 1].
+        weaken: the factor a contradicted failure point's weight is multiplied by, in (0, 1]; 1: never.
+        learn: whether a contradiction weakens the memory here (False in an eval env or a remote worker).
+        predicate: what a failure is, where no recorder's mark (``failure_key``) precedes it.
+        observation_key, action_key: where ``s`` and the one-hot action live.
+        mask_key: the action mask TorchRL's modules read; refused_key: the refusals before the probes.
+        failure_key: a recorder's failure mark under ``"next"``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from dmm_rl import FailureMemory, FailureShield
+        >>> memory = FailureMemory(state_dim=4, action_dim=2, sigma=0.5, aggregate="max")
+        >>> memory.add(torch.zeros(1, 4), torch.tensor([[1.0, 0.0]]))  # action 0 failed at s = 0
+        >>> env = TransformedEnv(GymEnv("CartPole-v1"), FailureShield(memory))
+        >>> shield = env.transform
+        >>> shield.mask(torch.zeros(1, 4)).tolist()  # at s = 0, action 0 is refused
+        [[False, True]]
+    """
+
+    def __init__(
+        self,
+        memory: FailureMemory,
+        threshold: float = 0.5,
+        margin: float = 0.25,
+        *,
+        probe: float = 0.0,
+        weaken: float = 0.5,
+        learn: bool = True,
+        predicate: Predicate | None = None,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        mask_key: NestedKey = "action_mask",
+        refused_key: NestedKey = "refused",
+        failure_key: NestedKey = "failure",
+    ) -> None:
+        if not isinstance(memory, FailureMemory):
+            raise TypeError(f"FailureShield: memory must be a FailureMemory, got {type(memory).__name__}.")
+        owner = "FailureShield"
+        self.threshold = validation.number(threshold, "threshold", owner, ge=0)
+        self.margin = validation.number(margin, "margin", owner, ge=0)
+        self.probe = validation.number(probe, "probe", owner, ge=0, le=1)
+        self.weaken = validation.number(weaken, "weaken", owner, gt=0, le=1)
+        if predicate is not None and not callable(predicate):
+            raise TypeError(f"FailureShield: predicate must be callable, got {predicate!r}.")
+        super().__init__(in_keys=[observation_key, action_key], out_keys=[mask_key, refused_key])
+        self.memory = memory
+        self.penalty = FailurePenalty(memory, ActionSpace(True, memory.action_dim))
+        self.learn = bool(learn)
+        self.predicate = predicate or terminated_not_truncated
+        self.observation_key, self.action_key = observation_key, action_key
+        self.mask_key, self.refused_key, self.failure_key = mask_key, refused_key, failure_key
+        self.weakened = 0  # failure points weakened by this shield (in this process)
+        self._warned = False
+
+    # -- the rule -------------------------------------------------------------------------------------
+    def refused(self, states: torch.Tensor) -> torch.Tensor:
+        """The actions the memory refuses ``[B, n]`` (bool) for states ``[B, state_dim]``: ``P > threshold``
+        and ``P > min_a P + margin``; never every action of a state."""
+        p = self.penalty.every_action(states)
+        return (p > self.threshold) & (p > p.amin(-1, keepdim=True) + self.margin)
+
+    def mask(self, states: torch.Tensor) -> torch.Tensor:
+        """The allowed actions ``[B, n]`` (bool): the ones :meth:`refused` does not refuse."""
+        return ~self.refused(states)
+
+    def _write(self, out: TensorDictBase) -> TensorDictBase:
+        """Writes the mask and the refusals of ``out``'s observations (any batch shape)."""
+        states = out.get(self.observation_key)
+        batch = states.shape[:-1]
+        refused = self.refused(states.reshape(-1, states.shape[-1])).reshape(*batch, -1)
+        allowed = ~refused
+        if exploration_type() in (ExplorationType.RANDOM, None) and self.probe > 0 and self.learn:
+            allowed = allowed | (refused & (torch.rand(refused.shape, device=refused.device) < self.probe))
+        existing = out.get(self.mask_key, None)
+        if existing is not None:  # the env's own mask: both must allow; never nothing
+            both = allowed & existing.bool()
+            allowed = torch.where(both.any(-1, keepdim=True), both, existing.bool())
+        out.set(self.mask_key, allowed)
+        out.set(self.refused_key, refused)
+        return out
+
+    # -- in an env ------------------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._write(tensordict_reset)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.learn:
+            self._contradicted(tensordict.copy().set("next", next_tensordict))
+        return self._write(next_tensordict)
+
+    def _contradicted(self, transition: TensorDictBase) -> int:
+        """Weakens the failure points behind each refused action that was taken and did not fail."""
+        refused = transition.get(self.refused_key, None)
+        if refused is None:
+            return 0
+        action = transition.get(self.action_key).bool()
+        flag = transition.get(("next", self.failure_key), None)
+        failed = failure_mask(self.predicate, transition) if flag is None else flag.reshape(transition.shape)
+        tried = (refused & action).any(-1) & ~failed.bool()
+        if not tried.any():
+            return 0
+        if not self._warned and os.getpid() != self.memory.home_pid and not self.memory.is_shared:
+            self._warned = True
+            warnings.warn(
+                f"FailureShield in process {os.getpid()} weakens a private copy of a FailureMemory made in "
+                f"process {self.memory.home_pid}: no other process will see it. Call memory.share_memory() "
+                "before the workers start, or give the workers' shields learn=False and append a "
+                "FailureShield to the learner's replay buffer (it weakens from the data).",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        states = transition.get(self.observation_key)[tried]
+        actions = transition.get(self.action_key)[tried]
+        weakened = self.memory.weaken(
+            states.reshape(len(states), -1),
+            actions.reshape(len(actions), -1),
+            self.weaken,
+            self.threshold / 2,
+        )
+        self.weakened += weakened
+        return weakened
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        n = self.memory.action_dim
+        action_spec = self.parent.full_action_spec[self.action_key]
+        space = ActionSpace.of(action_spec)  # refuses an index (Categorical) action
+        if not space.discrete or space.size != n:
+            raise ValueError(
+                f"FailureShield: needs one-hot actions of {n} (the memory's action_dim); the env's action "
+                f"spec is {type(action_spec).__name__} of shape {tuple(action_spec.shape)} (continuous "
+                "actions are not shielded)."
+            )
+        action_shape = action_spec.shape
+        spec = Binary(n=n, shape=action_shape, dtype=torch.bool, device=observation_spec.device)
+        observation_spec[self.mask_key] = spec
+        observation_spec[self.refused_key] = spec.clone()
+        return observation_spec
+
+    # -- in a replay buffer: learn from the data ------------------------------------------------------
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """At a replay buffer's ``extend``: weakens from the stored transitions' refusals (once each)."""
+        if in_replay_buffer(self) and self.learn:
+            self._contradicted(tensordict)
+        return tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """In a replay buffer (a sample) it does nothing: the stored transitions were read at ``extend``."""
+        return tensordict
