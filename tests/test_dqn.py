@@ -131,3 +131,21 @@ def test_target_network_is_copied_every_target_update_every_steps():
     finally:
         trainer.close()
     assert copies == [False, False, True, False, False, True, False]
+
+
+def test_each_training_episodes_failures_are_counted_across_batches_and_envs():
+    from dmm_rl.agents.dqn import make_trainer
+
+    trainer = make_trainer(dataclasses.replace(SHORT, log_dir=None))
+    try:
+        t = torch.tensor
+        # one env: an episode ends with 2 failures, the next carries 1 over into the next batch
+        assert trainer._episode_failures(t([1, 0, 1, 1]).bool(), t([0, 0, 1, 0]).bool()) == [2]
+        assert trainer._episode_failures(t([0, 1]).bool(), t([1, 1]).bool()) == [1, 1]
+        # two envs side by side (a batched env's [envs, time] batch): each env's own count, env by env
+        trainer.episode_failures = []
+        failed, done = t([[1, 1, 0], [0, 0, 1]]).bool(), t([[0, 1, 0], [1, 0, 0]]).bool()
+        assert trainer._episode_failures(failed, done) == [2, 0]
+        assert trainer.episode_failures == [0, 1]
+    finally:
+        trainer.close()

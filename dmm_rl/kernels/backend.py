@@ -35,6 +35,11 @@ INDEX_MIN_SIZE = {
     "sum": {2: 25_000, 4: 15_000, 6: 18_000, 8: 20_000, 10: 40_000},
 }
 INDEX_MAX_DIM = 10
+# "auto" answers a small call densely even where the memory is indexed: a call of q (state, action) pairs
+# over N points stays dense while q * N is below this. The index costs about 10 ms a call whatever q, the
+# dense sum about 0.05 us per pair and point: one state's actions at N = 1e5 (a shield's or an explorer's
+# step) take ~7 ms dense against ~11 indexed, 8 states at 1e5 ~30 against ~12 (one thread, loaded machine).
+DENSE_WORK = 400_000
 
 
 class IndexCache:
@@ -99,7 +104,8 @@ class PenaltyBackend:
         batch, n_act = actions.shape[:2]
         if len(m) == 0 or batch == 0:
             return states.new_zeros(batch, n_act)
-        if self.path(m) == "indexed":
+        small = self.mode == "auto" and batch * n_act * len(m) < DENSE_WORK
+        if self.path(m) == "indexed" and not small:
             return self._indexed(m, states, actions)
         joined = self._joined(m, states.repeat_interleave(n_act, 0), actions.reshape(batch * n_act, -1))
         return self._dense(m, joined).reshape(batch, n_act)
