@@ -73,12 +73,13 @@ def main() -> None:
         row["shield_ms"] = row["shielded_ms"] - row["plain_ms"]
         rows.append(row)
         print(
-            f"{n:>9} {row['path']:>8} {row['plain_ms']:>13.3f} {row['shielded_ms']:>16.3f} {row['shield_ms']:>9.3f}",
+            f"{n:>9} {row['path']:>8} {row['plain_ms']:>13.3f} {row['shielded_ms']:>16.3f} "
+            f"{row['shield_ms']:>9.3f}",
             flush=True,
         )
     meta = {
         "command": "python recipes/bench_shield.py",
-        "setting": "CartPole-v1, random actions, 4-D state scaled by (2.4, 3, 0.21, 3), sigma 0.3, max, 1 thread",
+        "setting": "CartPole-v1, random actions, the state scaled by (2.4, 3, 0.21, 3), sigma 0.3, max, 1 thread",
         "learn": "False (no weakening: the cost of the mask alone; the memory does not grow)",
         "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(),
