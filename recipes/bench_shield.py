@@ -79,7 +79,7 @@ def main() -> None:
         )
     meta = {
         "command": "python recipes/bench_shield.py",
-        "setting": "CartPole-v1, random actions, the state scaled by (2.4, 3, 0.21, 3), sigma 0.3, max, 1 thread",
+        "setting": "CartPole-v1, random actions, state scale (2.4, 3, 0.21, 3), sigma 0.3, max, 1 thread",
         "learn": "False (no weakening: the cost of the mask alone; the memory does not grow)",
         "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(),
