@@ -31,9 +31,10 @@ import torch
 from torchrl.envs import EnvBase, GymEnv, RewardSum, TransformedEnv
 
 from dmm_rl import atomic
-from dmm_rl.agents.dqn import DQN, DQNConfig, compile_loss, make_trainer
+from dmm_rl.agents.dqn import DQN, DQNConfig, make_trainer
 from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
+from dmm_rl.runs.update import GradientStep, make_adam
 
 STEPS, UPDATES = 256, 128  # one training block
 
@@ -81,24 +82,19 @@ def collector_frame(agent: DQN) -> Callable[[], object]:
 
 def dqnloss_update(agent: DQN, fused: bool = False, compiled: bool = False) -> Callable[[], object]:
     """dmm_rl's gradient step as :meth:`dmm_rl.agents.dqn.DQN.learn` runs it: minibatches split from one
-    sampled block (the block's sampling is counted, shared by its updates), ``DQNLoss``, Adam, ``HardUpdate``.
-    ``fused``: the same with torch's fused Adam kernel (faster, not bit-identical, so not the default);
-    ``compiled``: with the compiled loss of ``DQNConfig(compile=True)`` (compiled before the timing)."""
-    c, loss, optim = agent.config, agent.loss, agent.optim
-    if fused:
-        optim = torch.optim.Adam(loss.parameters(), lr=c.lr, fused=True)
-    compute = compile_loss(loss) if compiled else loss
+    sampled block (the block's sampling is counted, shared by its updates), the run layer's
+    :class:`~dmm_rl.runs.update.GradientStep` (``DQNLoss``, Adam, the clip, ``HardUpdate``). ``fused``: with
+    torch's fused Adam kernel; ``compiled``: the compiled step of ``DQNConfig(compile=True)`` (compiled
+    before the timing). Both are faster and equal to float rounding, not bit for bit."""
+    c, loss = agent.config, agent.loss
+    optim = make_adam(loss.parameters(), c.lr, fused)
+    step = GradientStep(loss, optim, ("loss",), agent.target_updater, c.grad_clip, compile=compiled)
     batches: list = []
 
     def update() -> None:
         if not batches:
             batches.extend(agent.buffer.sample().split(c.batch_size))
-        value = compute(batches.pop())["loss"]
-        optim.zero_grad(set_to_none=True)
-        value.backward()
-        torch.nn.utils.clip_grad_norm_(loss.parameters(), c.grad_clip)
-        optim.step()
-        agent.target_updater.step()
+        step(batches.pop())
 
     return update
 

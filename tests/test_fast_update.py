@@ -1,5 +1,6 @@
-"""The faster update: torch's fused Adam and a compiled loss train the same network as the default update, to
-float rounding (not bit for bit, which is why both are off by default)."""
+"""The faster update: torch's fused Adam and a compiled gradient step train the same network as the default
+update, to float rounding: losses within a relative 1e-4, parameters within rtol 1e-4 and atol 1e-5 after 4
+blocks of 16 steps (not bit for bit, which is why both are off by default)."""
 
 from __future__ import annotations
 
@@ -57,4 +58,30 @@ def test_fused_adam_trains_the_same_network():
 
 @pytest.mark.slow
 def test_compiled_loss_trains_the_same_network():
-    assert_same_training(dataclasses.replace(CONFIG, compile=True, fused_adam=True))
+    assert_same_training(dataclasses.replace(CONFIG, compile=True))  # the loss and the Adam step compiled
+
+
+def test_every_agent_takes_the_same_fast_step():
+    """SAC and the safety critic build their updates from the run layer's GradientStep too: fused Adam and
+    the compiled step are options of every agent (the compile itself is the same code as DQN's, tested
+    above; building it compiles nothing until the first step)."""
+    from dmm_rl.agents.sac import SAC, SACConfig
+    from dmm_rl.agents.safety import SafeDQN, SafeDQNConfig
+
+    sac = SAC(
+        SACConfig(hidden=(16,), compile=True, fused_adam=True, log_dir=None), gym_env("InvertedPendulum-v5")
+    )
+    safe = SafeDQN(
+        SafeDQNConfig(hidden=(16,), compile=True, fused_adam=True, log_dir=None), gym_env("CartPole-v1")
+    )
+    try:
+        for step, optim in (
+            (sac.step, sac.optim),
+            (safe.step, safe.optim),
+            (safe.risk_step, safe.risk_optim),
+        ):
+            assert isinstance(step.forward, torch._dynamo.eval_frame.OptimizedModule)
+            assert optim.defaults["fused"] and step.optimizer_step == optim.step  # fused: one kernel already
+    finally:
+        sac.collector.shutdown()
+        safe.collector.shutdown()

@@ -1,18 +1,67 @@
-"""The README's example is a contract: run it as written."""
+"""The README and docs/ examples are a contract: each runs as written, and every link leads somewhere."""
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = sorted([README, *ROOT.glob("docs/**/*.md")])
 
 
-def test_readme_example_runs():
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
-    assert blocks, "the README has no python example"
-    exec(compile(blocks[0], str(README), "exec"), {})
+def python_blocks(page: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)
+
+
+def test_readme_examples_run_in_order():
+    blocks = python_blocks(README)
+    assert len(blocks) >= 2, "the README has no python example"
+    namespace: dict = {}
+    for block in blocks:  # later examples build on the earlier ones' names, as a reader's session would
+        exec(compile(block, str(README), "exec"), namespace)
+
+
+DOC_BLOCKS = [
+    pytest.param(block, id=f"{page.relative_to(ROOT)}-{i}")
+    for page in PAGES
+    if page != README
+    for i, block in enumerate(python_blocks(page))
+]
+
+
+@pytest.mark.parametrize("block", [p for p in DOC_BLOCKS if "__main__" not in p.values[0]])
+def test_docs_examples_run(block):
+    exec(compile(block, "docs", "exec"), {})
+
+
+@pytest.mark.slow  # worker processes start by spawn: the example runs as a script, in a fresh interpreter
+@pytest.mark.parametrize("block", [p for p in DOC_BLOCKS if "__main__" in p.values[0]])
+def test_docs_examples_with_worker_processes_run_as_scripts(block, tmp_path):
+    script = tmp_path / "example.py"
+    script.write_text(block)
+    done = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_every_relative_link_leads_to_a_file():
+    broken = []
+    for page in PAGES:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" not in target and not (page.parent / target).exists():
+                broken.append(f"{page.relative_to(ROOT)} -> {target}")
+    assert not broken, broken
 
 
 def test_readme_test_command_is_what_ci_runs():
     commands = re.findall(r"```bash\n(.*?)```", README.read_text(), flags=re.S)
     test_command = next(c.strip() for c in commands if "pytest" in c)
     assert test_command in (README.parent / ".ci" / "run").read_text()
+
+
+def test_readme_is_a_front_page():
+    assert len(README.read_text().splitlines()) <= 250

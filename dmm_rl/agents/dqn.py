@@ -38,6 +38,7 @@ from dmm_rl.runs import run
 from dmm_rl.runs.config import DMMConfig, RunConfig, fingerprint, option
 from dmm_rl.runs.run import Agent, EnvFactory
 from dmm_rl.runs.training import Trainer, TrainResult, evaluate
+from dmm_rl.runs.update import GradientStep, make_adam
 
 __all__ = [
     "DMMConfig",
@@ -76,12 +77,6 @@ class DQNConfig(RunConfig):
     loss_function: str = "smooth_l1"  # SB3 uses the Huber loss
     grad_clip: float = 10.0
     double_dqn: bool = False
-    fused_adam: bool = (
-        False  # torch's fused Adam kernel: faster, equal to Adam to float rounding, not bit for bit
-    )
-    compile: bool = (
-        False  # torch.compile the loss (inductor; its on-disk caches make later runs compile fast)
-    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -127,13 +122,6 @@ def make_actor(
     )
 
 
-def compile_loss(loss: DQNLoss):
-    """``torch.compile`` of the loss module (the forward; autograd compiles its backward). Inductor keeps
-    its compiled graphs on disk (``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so the cost,
-    about a minute on one core, is paid once per machine and a later run loads them in seconds."""
-    return torch.compile(loss, dynamic=False)
-
-
 class DQN(Agent):
     """DQN or DQN-DMM: its pieces, built in order, and :meth:`learn`, one training step.
 
@@ -175,8 +163,10 @@ class DQN(Agent):
         self.loss.make_value_estimator(gamma=c.gamma)
         # torchrl >= 0.15: HardUpdate copies every `value_network_update_interval` step() calls
         self.target_updater = HardUpdate(self.loss, value_network_update_interval=c.target_update_every)
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, fused=c.fused_adam or None)
-        self.compute_loss = compile_loss(self.loss) if c.compile else self.loss
+        self.optim = make_adam(self.loss.parameters(), c.lr, c.fused_adam)
+        self.step = GradientStep(
+            self.loss, self.optim, ("loss",), self.target_updater, c.grad_clip, compile=c.compile
+        )
 
     def make_env(self) -> EnvBase:
         """The training env over ``base_env``: the env return tracked and, for DQN-DMM, the recorder (and
@@ -204,13 +194,7 @@ class DQN(Agent):
                 shaping = samples["next", "reward"] - samples["next", "env_reward"]
                 logs["dmm/mean_shaping"] = float(shaping.mean())
             for batch in samples.split(c.batch_size):
-                loss_value = self.compute_loss(batch)["loss"]
-                self.optim.zero_grad(set_to_none=True)
-                loss_value.backward()
-                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.grad_clip)
-                self.optim.step()
-                self.target_updater.step()
-                block_loss += loss_value.detach()
+                block_loss += self.step(batch)["loss"].detach()
             logs["train/loss"] = float(block_loss) / c.updates_per_batch
         logs["train/epsilon"] = float(self.explore.eps)
         if self.memory is not None:

@@ -27,6 +27,7 @@ from dmm_rl.runs import run
 from dmm_rl.runs.config import RunConfig
 from dmm_rl.runs.run import Agent, EnvFactory
 from dmm_rl.runs.training import Trainer, TrainResult
+from dmm_rl.runs.update import GradientStep, make_adam
 
 __all__ = ["SAC", "SACConfig", "make_trainer", "train"]
 
@@ -129,7 +130,9 @@ class SAC(Agent):
         )
         self.loss.make_value_estimator(gamma=c.gamma)
         self.target_updater = SoftUpdate(self.loss, tau=c.tau)
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr)
+        self.optim = make_adam(self.loss.parameters(), c.lr, c.fused_adam)
+        terms = ("loss_actor", "loss_qvalue", "loss_alpha")  # disjoint parameters: one Adam is three
+        self.step = GradientStep(self.loss, self.optim, terms, self.target_updater, compile=c.compile)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Stores a collected batch and, once ``frames >= learning_starts``, trains ``updates_per_batch``
@@ -145,12 +148,7 @@ class SAC(Agent):
                     (samples["next", "reward"] - samples["next", "env_reward"]).mean()
                 )
             for batch in samples.split(c.batch_size):
-                out = self.loss(batch)
-                loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
-                self.optim.zero_grad(set_to_none=True)
-                loss.backward()
-                self.optim.step()
-                self.target_updater.step()
+                out = self.step(batch)
                 total += out["loss_qvalue"].detach()
             logs["train/loss"] = float(total) / c.updates_per_batch
             logs["train/alpha"] = float(out["alpha"])

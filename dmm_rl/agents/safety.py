@@ -43,6 +43,7 @@ from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.runs import run
 from dmm_rl.runs.run import EnvFactory
 from dmm_rl.runs.training import TrainResult
+from dmm_rl.runs.update import GradientStep, make_adam
 from dmm_rl.transforms import FailureRecorder
 
 FLAG_KEY = "failure"  # the recorder's mark, under "next"
@@ -224,7 +225,10 @@ class SafeDQN(DQN):
         self.risk_loss = DQNLoss(self.risk_actor, loss_function=c.loss_function, delay_value=True)
         self.risk_loss.make_value_estimator(gamma=s.gamma_risk)
         self.risk_updater = HardUpdate(self.risk_loss, value_network_update_interval=s.target_update_every)
-        self.risk_optim = torch.optim.Adam(self.risk_loss.parameters(), lr=s.lr)
+        self.risk_optim = make_adam(self.risk_loss.parameters(), s.lr, c.fused_adam)
+        self.risk_step = GradientStep(
+            self.risk_loss, self.risk_optim, ("loss",), self.risk_updater, c.grad_clip, compile=c.compile
+        )
 
     def make_env(self) -> EnvBase:
         """The env return tracked, and the run's failures marked in the data (no memory)."""
@@ -279,13 +283,7 @@ class SafeDQN(DQN):
         if frames >= c.learning_starts:
             block_loss = 0.0
             for batch in self.buffer.sample().split(c.batch_size):
-                loss_value = self.risk_loss(self.risk_batch(batch))["loss"]
-                self.risk_optim.zero_grad(set_to_none=True)
-                loss_value.backward()
-                torch.nn.utils.clip_grad_norm_(self.risk_loss.parameters(), c.grad_clip)
-                self.risk_optim.step()
-                self.risk_updater.step()
-                block_loss += loss_value.detach()
+                block_loss += self.risk_step(self.risk_batch(batch))["loss"].detach()
             logs["safety/loss"] = float(block_loss) / c.updates_per_batch
         return logs
 

@@ -115,6 +115,10 @@ class RunConfig:
     async_collection: bool = (
         False  # collect the next batch in a worker process while learning (one batch lag)
     )
+    fused_adam: bool = False  # torch's fused Adam kernel: faster, equal to Adam to float rounding
+    compile: bool = (
+        False  # torch.compile the gradient step (runs.update.GradientStep): faster, to float rounding
+    )
     logger: str = option("csv")  # "csv", "tensorboard" or "wandb" (torchrl.record.loggers)
     log_dir: str | None = option("results/logs")  # logs; None: no logging
     exp_name: str | None = option(None)  # default: "<agent>_seed<seed>"
