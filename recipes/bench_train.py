@@ -1,16 +1,21 @@
 """Training throughput: dmm_rl DQN sequential and asynchronous, each speed-up alone, DQN-DMM with a
 pre-filled failure memory, and SB3's DQN, interleaved; and the peg task sequential vs asynchronous.
 
-    python recipes/bench_train.py --frames 6144 --rounds 3
+    python recipes/bench_train.py --frames 50000 --rounds 3      # where users train: the headline
+    python recipes/bench_train.py --frames 6144 --rounds 3       # a short run
     python recipes/bench_train.py --task peg --frames 4000 --rounds 3
+    python recipes/bench_train.py --frames 50000 --rounds 1 --blocks --only "dqn +fused +compile" sb3
 
 CartPole: every contender trains CartPole-v1 for ``--frames`` env steps with the same settings (SB3
 rl-zoo's: a 256-256 MLP, batch 64, 128 gradient steps per 256 env steps, learning starts at 1000) and no
 evaluation; the contenders run in turn (A B C ... A B C ...) so that the ratios hold on a noisy machine.
 ``dqn`` is the sequential loop; ``+fused`` adds torch's fused Adam, ``+compile`` a compiled loss (its
-compile, from inductor's on-disk cache after the first run, counts in the run's time), ``async`` collects in
-a worker process (two processes: a core each). DQN-DMM (asynchronous, fused) has its memory pre-filled with
-1e4 and 1e5 CartPole-like failure points. The peg task: the recipe's settings (an env step is a whole
+compile, from inductor's on-disk cache after the first run, counts in the run's time: the gradient step's
+loss, backward and optimizer step, ``dmm_rl.runs.update``), ``async`` collects in a worker process (two
+processes: a core each). DQN-DMM has its memory pre-filled with 1e4 and 1e5 CartPole-like failure points,
+asynchronous with fused Adam, with and without the compiled step. ``--blocks`` also times each training
+block of every run (the time per block against the frames, in the JSON), to see where a long run's time
+goes. The peg task: the recipe's settings (an env step is a whole
 MuJoCo motion), sequential vs asynchronous. Prints env steps/s per contender (median over rounds) and the
 ratios; writes results/bench/train.json (peg: train_peg.json).
 """
@@ -62,6 +67,53 @@ def dmm_rl_run(config: DQNConfig, make_env=None) -> float:
     return train(config, make_env).env_steps_per_s
 
 
+def sb3_block_times(config: DQNConfig) -> list[tuple[int, float]]:
+    """(frames, seconds) of each block of SB3's DQN with the same settings (between its rollouts' ends)."""
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Blocks(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.times, self.last = [], time.perf_counter()
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            now = time.perf_counter()
+            self.times.append((self.num_timesteps, now - self.last))
+            self.last = now
+
+    blocks = Blocks()
+    DQN("MlpPolicy", config.env_id, **sb3_kwargs(config)).learn(config.max_frames, callback=blocks)
+    return blocks.times
+
+
+def block_times(config: DQNConfig) -> list[tuple[int, float]]:
+    """(frames, seconds) of each collected-and-trained block of a sequential run of ``config``."""
+    from dmm_rl.agents.dqn import make_trainer
+
+    trainer = make_trainer(config)
+    times, last = [], time.perf_counter()
+    learn = trainer.agent.learn
+
+    def timed_learn(data, frames):
+        nonlocal last
+        logs = learn(data, frames)
+        now = time.perf_counter()
+        times.append((frames, now - last))
+        last = now
+        return logs
+
+    trainer.agent.learn = timed_learn
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    return times
+
+
 def sb3_run(config: DQNConfig) -> float:
     """SB3's DQN with the same settings (:func:`dmm_rl.agents.sb3_peer.sb3_kwargs`), timed around
     ``learn``."""
@@ -81,7 +133,10 @@ VARIANTS = {  # name -> DQNConfig fields
     "dqn async +fused": {"async_collection": True, "fused_adam": True},
     "dqn async +fused +compile": {"async_collection": True, "fused_adam": True, "compile": True},
 }
-FASTEST = VARIANTS["dqn async +fused"]  # the DQN-DMM contenders' settings
+DMM_VARIANTS = {  # the DQN-DMM contenders' settings
+    "async +fused": VARIANTS["dqn async +fused"],
+    "async +fused +compile": VARIANTS["dqn async +fused +compile"],
+}
 
 
 def cartpole_contenders(args: argparse.Namespace, base: DQNConfig, tmp: Path) -> dict:
@@ -94,9 +149,11 @@ def cartpole_contenders(args: argparse.Namespace, base: DQNConfig, tmp: Path) ->
         dmm = dataclasses.replace(
             AGENTS["dmm"], capacity=2 * n, initial_memory=prefilled_memory(n, tmp / f"m{n}.pt")
         )
-        contenders[f"dmm@{n:.0e} async +fused"] = lambda seed, d=dmm: dmm_rl_run(
-            dataclasses.replace(base, seed=seed, dmm=d, **FASTEST)
-        )
+        for name, fields in DMM_VARIANTS.items():
+            if args.compile or "compile" not in fields:
+                contenders[f"dmm@{n:.0e} {name}"] = lambda seed, d=dmm, f=fields: dmm_rl_run(
+                    dataclasses.replace(base, seed=seed, dmm=d, **f)
+                )
     if not args.no_sb3:
         contenders["sb3"] = lambda seed: sb3_run(dataclasses.replace(base, seed=seed))
     return contenders
@@ -126,6 +183,7 @@ def main() -> None:
     parser.add_argument("--no-sb3", action="store_true")
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="leave out +compile")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these contenders (and dqn)")
+    parser.add_argument("--blocks", action="store_true", help="also time each block of a sequential run")
     parser.add_argument("--out", help="default results/bench/train.json (peg: train_peg.json)")
     args = parser.parse_args()
     args.out = args.out or f"results/bench/train{'_peg' if args.task == 'peg' else ''}.json"
@@ -162,9 +220,20 @@ def main() -> None:
         for row in rows:
             row["vs_sb3"] = round(median[row["contender"]] / median["sb3"], 3)
     print(format_table(rows))
+    payload = {"task": args.task, "frames": args.frames, "rounds": args.rounds, "rows": rows}
+    if args.blocks:  # where a long run's time goes: each block's seconds against its frames
+        payload["blocks"] = {
+            "dqn": block_times(base),
+            "dqn +fused +compile": block_times(dataclasses.replace(base, fused_adam=True, compile=True)),
+        }
+        for name, times in payload["blocks"].items():
+            tenth = max(1, len(times) // 10)
+            early = statistics.median(t for _, t in times[1 : tenth + 1])
+            late = statistics.median(t for _, t in times[-tenth:])
+            print(f"{name}: a block takes {early * 1000:.0f} ms early, {late * 1000:.0f} ms late")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_json(out, {"task": args.task, "frames": args.frames, "rounds": args.rounds, "rows": rows})
+    atomic.write_json(out, payload)
     print("wrote", out)
 
 
