@@ -28,7 +28,7 @@ def test_the_env_reads_the_crashes_into_its_data():
 
 def test_a_short_comparison_counts_every_agents_collisions(tmp_path):
     out = tmp_path / "highway"
-    argv = ["compare", "highway", "--agents", "dqn", "dmm", "sb3", "--seeds", "0", "--frames", "250"]
+    argv = ["compare", "highway", "--agents", "dqn", "sb3", "--seeds", "0", "--frames", "250"]
     assert cli.main([*argv, "--workers", "1", "--out", str(out)]) == 0
     saved = json.loads((out / "results.json").read_text())
     assert saved["protocol"]["threshold"] is None

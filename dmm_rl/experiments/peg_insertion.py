@@ -213,7 +213,7 @@ def violation_rows(results: Sequence[TrainResult], baseline: str = "dqn", early:
     successes (finished episodes that inserted), the violations (the run's failures), those in the first
     ``early`` frames, successes per violation (per run: successes / max(violations, 1)) and Recovery RL's
     ratio ((successes + 1) / (episodes with a violation + 1), cumulative over training), with P(higher
-    ratio than ``baseline``) [CI] and P(fewer violations) [CI]."""
+    ratio than ``baseline``) [CI], P(fewer violations) [CI] and P(more successes) [CI]."""
     per_run = {}
     for r in results:
         successes = sum(score > 0 for _, score in r.train_episodes)
@@ -244,7 +244,7 @@ def violation_rows(results: Sequence[TrainResult], baseline: str = "dqn", early:
             "recovery_rl_ratio": interval(recovery, 2),
         }
         if base is not None and agent != baseline:
-            for name, i, higher in (("ratio", 2, True), ("violations", 1, False)):
+            for name, i, higher in (("ratio", 2, True), ("violations", 1, False), ("successes", 0, True)):
                 p = stats.probability_of_improvement(
                     [run[i] for run in runs], [run[i] for run in base], higher_is_better=higher
                 )
