@@ -224,3 +224,11 @@ def test_a_continuous_env_gets_the_sac_agents(tmp_path):
     assert cli.main([*argv, "--out", str(out), "--set", *settings]) == 0
     runs = json.loads((out / "results.json").read_text())["runs"]
     assert [r["agent"] for r in runs] == ["sac", "sac-dmm"]
+
+
+def test_a_time_limit_can_be_given_to_an_env_registered_without_one():
+    env = torchrl_env(GymSource(env_id="CliffWalking-v1", max_episode_steps=7))
+    env.set_seed(0)
+    data = env.rollout(100, break_when_any_done=True)  # a random walk on the cliff's edge, stopped at 7
+    assert data.shape[0] <= 7 and (data.shape[0] == 7) == bool(data["next", "truncated"][-1])
+    assert Failure.parse("reward<-50").predicate is not None

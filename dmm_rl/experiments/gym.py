@@ -7,7 +7,8 @@
 The env is a registered gymnasium id (``--env-id``; ``--import MODULE`` first imports a plugin package that
 registers it) or a factory ``module:function`` returning a gymnasium or a TorchRL env (``--env-factory``).
 What a failure is (``--failure``): ``terminated`` (terminated and not truncated, the default), ``info:KEY``
-(the step's ``info[KEY]`` is true, e.g. highway-env's ``info:crashed``), ``reward<X`` (a reward below X) or
+(the step's ``info[KEY]`` is true, e.g. highway-env's ``info:crashed``), ``reward<X`` (a reward below X: the
+cliff of ``CliffWalking-v1`` with ``--max-episode-steps 200``, an illegal move of ``Taxi-v4``) or
 ``cost>X`` (a ``cost`` above X: the entry TorchRL's Safety-Gymnasium wrapper writes, read from the info when
 the env keeps it there). Solved = a greedy evaluation mean at ``--target`` (default: the env spec's
 ``reward_threshold``; none: no solve measures). Observations of any shape and dtype are flattened and cast
@@ -58,7 +59,7 @@ from dmm_rl.agents.lagrangian import LagrangianConfig
 from dmm_rl.agents.sb3_peer import train_sb3
 from dmm_rl.comparison.runner import Agent, Peer
 from dmm_rl.experiments import Task, register
-from dmm_rl.experiments.recipe import base_config, compare, parse_options, task_parser
+from dmm_rl.experiments.recipe import base_config, compare, parse_options, positive_int, task_parser
 from dmm_rl.runs.config import DMMConfig, RunConfig, ShieldConfig
 from dmm_rl.transforms.predicates import (
     Predicate,
@@ -146,6 +147,7 @@ class GymSource:
     imports: tuple[str, ...] = ()
     observation_key: str | None = None
     info_keys: tuple[str, ...] = ()
+    max_episode_steps: int | None = None  # a time limit for an env registered without one
 
     @property
     def name(self) -> str:
@@ -175,9 +177,13 @@ def gymnasium_env(source: GymSource) -> gymnasium.Env | EnvBase:
                 f"--import {module}: it does not import ({type(err).__name__}: {err})."
             ) from None
     if source.factory is not None:
-        return _function(source.factory)()
+        env = _function(source.factory)()
+        if source.max_episode_steps is not None and isinstance(env, gymnasium.Env):
+            env = gymnasium.wrappers.TimeLimit(env, source.max_episode_steps)
+        return env
+    limit = {} if source.max_episode_steps is None else {"max_episode_steps": source.max_episode_steps}
     try:
-        return gymnasium.make(source.env_id)
+        return gymnasium.make(source.env_id, **limit)
     except gymnasium.error.Error as err:
         close = difflib.get_close_matches(source.env_id, list(gymnasium.registry), n=5, cutoff=0.5)
         hint = f"; close matches: {', '.join(close)}" if close else ""
@@ -397,6 +403,12 @@ def add_env_options(parser) -> None:
     )
     parser.add_argument("--observation-key", help="the entry of a dict observation the agents see")
     parser.add_argument(
+        "--max-episode-steps",
+        type=positive_int,
+        metavar="N",
+        help="a time limit (an env registered without one)",
+    )
+    parser.add_argument(
         "--state-scale",
         nargs="+",
         default=["auto"],
@@ -438,6 +450,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         imports=tuple(args.imports),
         observation_key=args.observation_key,
         info_keys=(failure.info_key,) if failure.info_key else (),
+        max_episode_steps=args.max_episode_steps,
     )
     facts = inspect_env(source, failure, args.state_scale)
     dmm = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=facts.state_scale)
