@@ -10,6 +10,7 @@ exploration, its exploration module. Everything else is TorchRL: ``QValueActor``
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -215,6 +216,13 @@ class DQN(Agent):
     def load_extra_state(self, state: dict) -> None:
         self.explore.load_state_dict(state["explore"])
         self.target_updater.counter = state["target_updater"]["counter"]
+
+
+def as_variant(config: DQNConfig, variant: type[DQNConfig], **fields) -> DQNConfig:
+    """``config``'s settings (e.g. a task's base config) as the config of a DQN variant that adds its own
+    ``fields`` (the safety critic's, the Lagrangian's); its ``dmm`` is dropped: a peer runs plain."""
+    shared = {f.name: getattr(config, f.name) for f in dataclasses.fields(DQNConfig)}
+    return variant(**{**shared, "dmm": None}, **fields)
 
 
 # -- a run --------------------------------------------------------------------------------------------------

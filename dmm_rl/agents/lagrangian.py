@@ -16,7 +16,6 @@ so it grows while episodes fail more than the budget allows and shrinks back onc
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 
@@ -24,7 +23,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 
 from dmm_rl import validation
-from dmm_rl.agents.dqn import DQN, DQNConfig
+from dmm_rl.agents.dqn import DQN, DQNConfig, as_variant
 from dmm_rl.runs import run
 from dmm_rl.runs.run import EnvFactory
 from dmm_rl.runs.training import TrainResult
@@ -128,7 +127,5 @@ def train(
 ) -> TrainResult:
     """Trains one :class:`LagrangianDQN` on ``config``'s settings (a task's base config; its ``dmm`` is
     ignored) and ``lagrangian``'s; the signature of a :class:`~dmm_rl.comparison.runner.Peer`."""
-    fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(DQNConfig)}
-    fields["dmm"] = None
-    lagrangian_config = LagrangianDQNConfig(**fields, lagrangian=lagrangian or LagrangianConfig())
+    lagrangian_config = as_variant(config, LagrangianDQNConfig, lagrangian=lagrangian or LagrangianConfig())
     return run.train(LagrangianDQN, lagrangian_config, make_env, make_eval_env, resume)

@@ -22,7 +22,6 @@ checkpoints), and as a :class:`~dmm_rl.comparison.runner.Peer` it plugs into any
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 
@@ -37,7 +36,7 @@ from torchrl.modules import MLP, EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
 from dmm_rl import validation
-from dmm_rl.agents.dqn import DQN, DQNConfig, random_frames
+from dmm_rl.agents.dqn import DQN, DQNConfig, as_variant, random_frames
 from dmm_rl.failure_log import load_failures
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.runs import run
@@ -314,7 +313,5 @@ def train(
     """Trains one :class:`SafeDQN` on ``config``'s settings (a :class:`~dmm_rl.agents.dqn.DQNConfig`, e.g. a
     task's base config; its ``dmm`` is ignored) and ``safety``'s; the signature of a
     :class:`~dmm_rl.comparison.runner.Peer`."""
-    fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(DQNConfig)}
-    fields["dmm"] = None
-    safe = SafeDQNConfig(**fields, safety=safety or SafetyCriticConfig())
+    safe = as_variant(config, SafeDQNConfig, safety=safety or SafetyCriticConfig())
     return run.train(SafeDQN, safe, make_env, make_eval_env, resume)
