@@ -43,8 +43,8 @@ def task_parser(
     doc: str, agents: Sequence[str], frames: int, out: str, task: str | None = None
 ) -> argparse.ArgumentParser:
     """The options every task takes: ``--agent``, ``--seeds``/``--num-seeds``, ``--frames``, ``--no-stop``,
-    ``--workers``, ``--async``, ``--out``, ``--backend``, the sweep (``--sigma``, ``--lam``) and the
-    checkpoints. Parse them with :func:`parse_options`, which also refuses a repeated seed."""
+    ``--workers``, ``--async``, ``--fast``, ``--out``, ``--backend``, the sweep (``--sigma``, ``--lam``) and
+    the checkpoints. Parse them with :func:`parse_options`, which also refuses a repeated seed."""
     parser = argparse.ArgumentParser(
         prog=f"dmm-rl compare {task}" if task else None,
         description=doc,
@@ -65,6 +65,12 @@ def task_parser(
         action="store_true",
         help="collect each run's next batch in a worker process while it learns (a policy lag of one batch; "
         "two cores per run)",
+    )
+    parser.add_argument(
+        "--fast",
+        action="store_true",
+        help="fused Adam and the compiled gradient step (equal to float rounding, not bit for bit; the "
+        "compile is paid once per machine)",
     )
     parser.add_argument("--out", default=out)
     parser.add_argument(
@@ -119,7 +125,7 @@ def checkpoint_options(args: argparse.Namespace, out: str | Path) -> dict:
 
 
 def base_config(base: RunConfig, args: argparse.Namespace, target: float) -> RunConfig:
-    """``base`` with the options' budget, stop rule, log folder and checkpoint period."""
+    """``base`` with the options' budget, stop rule, log folder, checkpoint period and speed-ups."""
     return dataclasses.replace(
         base,
         max_frames=args.frames,
@@ -128,6 +134,8 @@ def base_config(base: RunConfig, args: argparse.Namespace, target: float) -> Run
         logger=args.logger,
         checkpoint_every=args.checkpoint_every,
         async_collection=args.async_collection,
+        fused_adam=base.fused_adam or args.fast,
+        compile=base.compile or args.fast,
     )
 
 
