@@ -107,3 +107,13 @@ def test_the_installed_commands_refuse_with_one_line(tmp_path):
         lines = done.stderr.strip().splitlines()
         assert done.returncode != 0 and "error:" in lines[-1] and "Traceback" not in done.stderr, done.stderr
         assert list(tmp_path.iterdir()) == [], "a refused command wrote something"
+
+
+def test_fast_turns_on_fused_adam_and_the_compiled_step():
+    from dmm_rl.agents.dqn import DQNConfig
+    from dmm_rl.experiments.recipe import base_config, parse_options, task_parser
+
+    parser = task_parser("doc", ["dqn"], frames=100, out="out", task="t")
+    for argv, fast in (([], False), (["--fast"], True)):
+        config = base_config(DQNConfig(), parse_options(parser, argv), 1.0)
+        assert config.fused_adam is fast and config.compile is fast
