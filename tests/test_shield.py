@@ -45,6 +45,10 @@ def test_an_action_is_refused_only_where_it_is_clearly_worse_than_another():
     for bad in ({"threshold": -1}, {"margin": float("nan")}, {"probe": 1.5}, {"weaken": 0}):
         with pytest.raises(ValueError, match=list(bad)[0]):
             FailureShield(memory, **bad)
+    donut = FailureMemory(1, 3, kernel="donut")
+    with pytest.raises(ValueError, match="donut kernel takes no weights"):
+        FailureShield(donut)
+    assert FailureShield(donut, learn=False).refused(torch.zeros(1, 1)).tolist() == [[False, False, False]]
 
 
 def shielded_cartpole(memory: FailureMemory, **kw) -> TransformedEnv:

@@ -100,6 +100,11 @@ class FailureShield(Transform):
         self.weaken = validation.number(weaken, "weaken", owner, gt=0, le=1)
         if predicate is not None and not callable(predicate):
             raise TypeError(f"FailureShield: predicate must be callable, got {predicate!r}.")
+        if memory.kernel != "gaussian" and learn and self.weaken < 1:
+            raise ValueError(
+                "FailureShield: the donut kernel takes no weights, so it cannot weaken: give learn=False or "
+                "weaken=1."
+            )
         super().__init__(in_keys=[observation_key, action_key], out_keys=[mask_key, refused_key])
         self.memory = memory
         self.penalty = FailurePenalty(memory, ActionSpace(True, memory.action_dim))
