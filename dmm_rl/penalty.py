@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torchrl.data import Categorical, OneHot, TensorSpec
+from torchrl.data import Categorical, MultiOneHot, OneHot, TensorSpec
 
 from dmm_rl.memory import FailureMemory
 
@@ -38,7 +38,13 @@ class ActionSpace:
     @classmethod
     def of(cls, spec: TensorSpec) -> ActionSpace:
         """The action space of a TorchRL action spec: ``OneHot`` is discrete, a real-valued box continuous;
-        a ``Categorical`` (index) action is refused, since the memory holds action encodings."""
+        a ``Categorical`` (index) action is refused, since the memory holds action encodings, and so is a
+        multi-discrete one."""
+        if isinstance(spec, MultiOneHot):
+            raise ValueError(
+                "FailurePenalty: a multi-discrete (MultiOneHot) action is not supported: its every action is "
+                "not one set of one-hot rows."
+            )
         if isinstance(spec, OneHot):
             return cls(True, int(spec.shape[-1]))
         if isinstance(spec, Categorical):

@@ -62,6 +62,12 @@ def dict_dots() -> Dots:
     return Dots(dict_obs=True)
 
 
+def multi_discrete() -> Dots:
+    env = Dots()
+    env.action_space = gymnasium.spaces.MultiDiscrete([2, 3])
+    return env
+
+
 def transition(terminated, truncated, reward, **nxt) -> TensorDict:
     b = len(terminated)
     data = {
@@ -171,6 +177,7 @@ def test_settings_change_the_config_and_bad_ones_are_named():
             "agent sb3 needs a gymnasium env",
         ),
         (["--env-id", "CartPole-v1", "--set", "gamma=2"], "gamma"),
+        (["--env-factory", "test_gym_task:multi_discrete"], "discrete actions of MultiOneHot"),
     ],
 )
 def test_bad_input_is_refused_before_any_run(tmp_path, capsys, options, wanted):

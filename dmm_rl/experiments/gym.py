@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import gymnasium
 import numpy as np
 import torch
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Composite, OneHot, Unbounded
 from torchrl.envs import (
     Compose,
     DTypeCastTransform,
@@ -275,9 +275,10 @@ def inspect_env(source: GymSource, failure: Failure, state_scale: Sequence[str])
         env = torchrl_env(source)
         action_spec = env.action_spec
         discrete = action_spec.domain == "discrete"
-        if discrete and action_spec.shape[-1:] == ():
+        if discrete and (type(action_spec) is not OneHot):  # MultiOneHot subclasses OneHot
             raise ValueError(
-                f"{source.name}: discrete actions of shape {tuple(action_spec.shape)} are not supported."
+                f"{source.name}: discrete actions of {type(action_spec).__name__} (shape "
+                f"{tuple(action_spec.shape)}) are not supported: the agents take one Discrete action space."
             )
         if failure.info_key is not None:
             _check_info_key(raw, env, failure)
