@@ -70,6 +70,7 @@ class PenaltyBackend:
         self.cache: IndexCache | None = None
         self.fingerprints = PrefixFingerprints()
         self._fingerprinted = -1  # the memory version the fingerprints are of
+        self._points: tuple[tuple, torch.Tensor] | None = None  # the dense path's point vectors, keyed
 
     @property
     def mode(self) -> str:
@@ -83,6 +84,7 @@ class PenaltyBackend:
         """Drops the index and every fingerprint (after the points were replaced, not only added to). Other
         processes sharing the memory see its version change and drop theirs."""
         self.cache = None
+        self._points = None
         self.fingerprints.reset()
 
     def path(self, m: FailureMemory) -> str:
@@ -212,8 +214,7 @@ class PenaltyBackend:
 
     # -- the dense path -------------------------------------------------------------------------------
     def _dense(self, m: FailureMemory, queries: torch.Tensor) -> torch.Tensor:
-        size = len(m)
-        points = self._with_weight(m, self._joined(m, m.states[:size], m.actions[:size]), slice(0, size))
+        points = self._joined_points(m)
         ratio = m.donut_ratio if m.kernel == "donut" else None
         return dense_partial(
             self._with_weight(m, queries),
@@ -223,6 +224,17 @@ class PenaltyBackend:
             CHUNK_BYTES,
             donut_ratio=ratio,
         )
+
+    def _joined_points(self, m: FailureMemory) -> torch.Tensor:
+        """The memory's points as the dense path's vectors (scaled state, action, weight), kept until the
+        points change (an add, a weakening, a load: ``total_added`` or the version moves), so that a stream
+        of small queries (a shield's or an explorer's step) does not build them again at every call."""
+        key = (m.version, int(m.total_added), m.states.data_ptr(), m.weighted, m.dtype)
+        if self._points is None or self._points[0] != key:
+            size = len(m)
+            vectors = self._with_weight(m, self._joined(m, m.states[:size], m.actions[:size]), slice(0, size))
+            self._points = (key, vectors)
+        return self._points[1]
 
     # -- the indexed path -----------------------------------------------------------------------------
     def _indexed(self, m: FailureMemory, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
