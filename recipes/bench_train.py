@@ -226,6 +226,8 @@ def main() -> None:
             "dqn": block_times(base),
             "dqn +fused +compile": block_times(dataclasses.replace(base, fused_adam=True, compile=True)),
         }
+        if not args.no_sb3:
+            payload["blocks"]["sb3"] = sb3_block_times(base)
         for name, times in payload["blocks"].items():
             tenth = max(1, len(times) // 10)
             early = statistics.median(t for _, t in times[1 : tenth + 1])
