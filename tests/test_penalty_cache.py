@@ -192,3 +192,30 @@ def test_rows_stored_before_the_transform_was_appended_are_shaped_exactly(filled
     every = reference_all(memory, raw["observation"])
     tol = 0.5 * (1e-6 + 1e-5 * every).sum(1, keepdim=True) + 1e-6
     assert ((buffer[:200]["next", "reward"] - exact).abs() <= tol).all()
+
+
+def test_the_dense_path_builds_its_points_again_whenever_they_change():
+    """The dense path keeps the memory's point vectors between calls; every write that changes the points (an
+    add, a wrap of the ring, a weakening, a load, a clear) must give the penalty of a memory built afresh."""
+    g = torch.Generator().manual_seed(0)
+    memory = FailureMemory(3, 2, sigma=0.5, aggregate="max", capacity=50, penalty_mode="dense")
+    qs, qa = torch.randn(16, 3, generator=g), torch.eye(2)[torch.randint(2, (16,), generator=g)]
+
+    def assert_fresh() -> None:
+        fresh = FailureMemory(3, 2, sigma=0.5, aggregate="max", capacity=50, penalty_mode="dense")
+        fresh.load_state_dict(memory.state_dict())
+        assert torch.equal(memory.penalty(qs, qa), fresh.penalty(qs, qa))
+
+    memory.penalty(qs, qa)  # an empty memory's points kept
+    for write in (
+        lambda: new_points(memory, 20, g),
+        lambda: new_points(memory, 40, g),  # the ring wraps: slots overwritten, the size unchanged
+        lambda: memory.weaken(qs[:4], qa[:4], factor=0.5, above=0.0),
+        lambda: memory.load_state_dict(FailureMemory(3, 2, sigma=0.5, capacity=50).state_dict()),
+        lambda: new_points(memory, 5, g),
+        memory.clear,
+    ):
+        before = memory.penalty(qs, qa)
+        write()
+        assert_fresh()
+    assert not torch.equal(before, memory.penalty(qs, qa))  # the clear emptied it: the checks see changes
