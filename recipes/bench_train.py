@@ -184,8 +184,13 @@ def main() -> None:
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="leave out +compile")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these contenders (and dqn)")
     parser.add_argument("--blocks", action="store_true", help="also time each block of a sequential run")
+    parser.add_argument(
+        "--flush-denormal", action="store_true", help="torch.set_flush_denormal(True) first (a probe)"
+    )
     parser.add_argument("--out", help="default results/bench/train.json (peg: train_peg.json)")
     args = parser.parse_args()
+    if args.flush_denormal and not torch.set_flush_denormal(True):
+        parser.error("--flush-denormal: this CPU cannot flush denormals")
     args.out = args.out or f"results/bench/train{'_peg' if args.task == 'peg' else ''}.json"
     torch.set_num_threads(1)
 
