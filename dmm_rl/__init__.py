@@ -22,7 +22,12 @@ import importlib.util
 import sys
 import warnings
 
-from dmm_rl import envs as _envs  # noqa: F401  (registers the gymnasium ids)
+if importlib.util.find_spec("dmm_rl.envs") is None:  # a source tree on sys.path, not the installed package
+    raise ImportError(
+        "dmm_rl.envs (the repository's envs/ folder) is mapped by the install: run `pip install -e .` in the "
+        f"repository, or run from outside it (this dmm_rl is {__path__[0]})"
+    )
+from dmm_rl import envs as _envs  # noqa: E402, F401  (registers the gymnasium ids)
 
 _NAMES = {
     "DMMReward": "dmm_rl.transforms",

@@ -83,3 +83,13 @@ def test_the_harness_modules_old_names_still_import_with_a_warning():
         "dmm_rl.dqn moved to dmm_rl.agents.dqn",
         "True dmm_rl.comparison.stats dmm_rl.comparison.stats",
     ]
+
+
+def test_an_uninstalled_source_tree_says_to_install_it():
+    """Without the install's mapping of ``envs/`` (no site packages, the repo root on the path), the import
+    names the fix instead of a circular-import error."""
+    out = subprocess.run(
+        [sys.executable, "-S", "-c", "import dmm_rl"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode != 0
+    assert "pip install -e ." in out.stderr and "circular" not in out.stderr
