@@ -119,6 +119,9 @@ class RunConfig:
     compile: bool = (
         False  # torch.compile the gradient step (runs.update.GradientStep): faster, to float rounding
     )
+    flush_denormal: bool = option(
+        True  # denormal floats flushed to zero while training: the eager Adam's speed, the same values
+    )
     logger: str = option("csv")  # "csv", "tensorboard" or "wandb" (torchrl.record.loggers)
     log_dir: str | None = option("results/logs")  # logs; None: no logging
     exp_name: str | None = option(None)  # default: "<agent>_seed<seed>"

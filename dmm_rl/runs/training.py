@@ -9,10 +9,12 @@ budget, saves checkpoints (:class:`~dmm_rl.runs.checkpointer.Checkpointer`), and
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import statistics
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +27,32 @@ from tqdm.auto import tqdm
 from dmm_rl.memory import FailureMemory
 from dmm_rl.runs.config import RunConfig
 from dmm_rl.transforms.predicates import Predicate, failure_mask
+
+
+def flushes_denormals() -> bool:
+    """Whether this thread flushes denormal floats to zero (``torch.set_flush_denormal``)."""
+    return bool(torch.tensor(1e-39) == 0)
+
+
+@contextlib.contextmanager
+def flushed_denormals(enabled: bool = True) -> Iterator[None]:
+    """Denormal floats flushed to zero in this thread while inside (when ``enabled`` and the CPU can); the
+    thread's own setting comes back after.
+
+    Why: a long run leaves a quarter of Adam's moments denormal (below 1.2e-38: the squared gradients of
+    units that stopped learning), and torch's default CPU Adam, the eager step's, then takes about twice as
+    long per step (``recipes/bench_adam.py``). Values that small sit far below Adam's ``eps`` (1e-8), so
+    flushing them leaves the updates as they were: the pinned runs are bit-identical with it.
+    """
+    before = flushes_denormals()
+    if not enabled or before:
+        yield
+        return
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(before)
 
 
 @dataclass
@@ -144,33 +172,34 @@ class Trainer:
         )
         start = time.perf_counter() - result.wall_time_s  # a resumed run goes on counting its time
         batches = self.agent.collector if self.collection is None else self.collection
-        try:
-            for batch in () if self.finished else batches:
-                data = batch.reshape(-1)
-                result.frames += data.numel()
-                self._measure(batch)
-                self.agent.collected(data)
-                for name, value in self.agent.learn(data, result.frames).items():
-                    if name == "train/loss":
-                        result.losses.append(value)
-                    self._log(name, value)
-                bar.update(data.numel())
-                if result.frames >= self.next_eval:
-                    self._evaluate(bar)
+        with flushed_denormals(c.flush_denormal):  # the eager Adam's speed; no change to values
+            try:
+                for batch in () if self.finished else batches:
+                    data = batch.reshape(-1)
+                    result.frames += data.numel()
+                    self._measure(batch)
+                    self.agent.collected(data)
+                    for name, value in self.agent.learn(data, result.frames).items():
+                        if name == "train/loss":
+                            result.losses.append(value)
+                        self._log(name, value)
+                    bar.update(data.numel())
+                    if result.frames >= self.next_eval:
+                        self._evaluate(bar)
+                    result.wall_time_s = time.perf_counter() - start
+                    if self.checkpointer is not None:
+                        self.checkpointer.maybe_save()
+                    if self.finished:
+                        break
                 result.wall_time_s = time.perf_counter() - start
-                if self.checkpointer is not None:
-                    self.checkpointer.maybe_save()
-                if self.finished:
-                    break
-            result.wall_time_s = time.perf_counter() - start
-            busy = result.wall_time_s - self.eval_time - self.checkpoint_time
-            result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
-            result.test_returns, failed = greedy_episodes(
-                self.eval_env, self.agent.actor, c.test_episodes, c.failure
-            )
-            result.test_failures = None if failed is None else sum(failed)
-        finally:
-            bar.close()
+                busy = result.wall_time_s - self.eval_time - self.checkpoint_time
+                result.env_steps_per_s = result.frames / busy if busy > 0 else 0.0
+                result.test_returns, failed = greedy_episodes(
+                    self.eval_env, self.agent.actor, c.test_episodes, c.failure
+                )
+                result.test_failures = None if failed is None else sum(failed)
+            finally:
+                bar.close()
         result.actor, result.memory = self.agent.actor, self.agent.memory
         return result
 
