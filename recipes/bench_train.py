@@ -5,6 +5,7 @@ pre-filled failure memory, and SB3's DQN, interleaved; and the peg task sequenti
     python recipes/bench_train.py --frames 6144 --rounds 3       # a short run
     python recipes/bench_train.py --task peg --frames 4000 --rounds 3
     python recipes/bench_train.py --frames 50000 --rounds 1 --blocks --only "dqn +fused +compile" sb3
+    python recipes/bench_train.py --frames 50000 --rounds 1 --only "dqn, denormals kept" sb3
 
 CartPole: every contender trains CartPole-v1 for ``--frames`` env steps with the same settings (SB3
 rl-zoo's: a 256-256 MLP, batch 64, 128 gradient steps per 256 env steps, learning starts at 1000) and no
@@ -12,11 +13,13 @@ evaluation; the contenders run in turn (A B C ... A B C ...) so that the ratios 
 ``dqn`` is the sequential loop; ``+fused`` adds torch's fused Adam, ``+compile`` a compiled loss (its
 compile, from inductor's on-disk cache after the first run, counts in the run's time: the gradient step's
 loss, backward and optimizer step, ``dmm_rl.runs.update``), ``async`` collects in a worker process (two
-processes: a core each). DQN-DMM has its memory pre-filled with 1e4 and 1e5 CartPole-like failure points,
-asynchronous with fused Adam, with and without the compiled step. ``--blocks`` also times each training
-block of every run (the time per block against the frames, in the JSON), to see where a long run's time
-goes. The peg task: the recipe's settings (an env step is a whole
-MuJoCo motion), sequential vs asynchronous. Prints env steps/s per contender (median over rounds) and the
+processes: a core each); ``dqn, denormals kept`` is the eager step without the training loop's flush of
+denormal floats (``RunConfig.flush_denormal``; see ``bench_adam.py``). DQN-DMM has its memory pre-filled
+with 1e4 and 1e5 CartPole-like failure points, asynchronous with fused Adam, with and without the compiled
+step. ``--blocks`` also times each training block of a sequential run of ``dqn``, ``dqn, denormals kept``,
+``dqn +fused +compile`` and SB3 (the time per block against the frames, in the JSON), to see where a long
+run's time goes. The peg task: the recipe's settings (an env step is a whole MuJoCo motion), sequential vs
+asynchronous. Prints env steps/s per contender (median over rounds) and the
 ratios; writes results/bench/train.json (peg: train_peg.json).
 """
 
@@ -127,6 +130,7 @@ def sb3_run(config: DQNConfig) -> float:
 
 VARIANTS = {  # name -> DQNConfig fields
     "dqn": {},
+    "dqn, denormals kept": {"flush_denormal": False},  # the eager step as it ran before
     "dqn +fused": {"fused_adam": True},
     "dqn +fused +compile": {"fused_adam": True, "compile": True},
     "dqn async": {"async_collection": True},
@@ -184,13 +188,8 @@ def main() -> None:
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="leave out +compile")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these contenders (and dqn)")
     parser.add_argument("--blocks", action="store_true", help="also time each block of a sequential run")
-    parser.add_argument(
-        "--flush-denormal", action="store_true", help="torch.set_flush_denormal(True) first (a probe)"
-    )
     parser.add_argument("--out", help="default results/bench/train.json (peg: train_peg.json)")
     args = parser.parse_args()
-    if args.flush_denormal and not torch.set_flush_denormal(True):
-        parser.error("--flush-denormal: this CPU cannot flush denormals")
     args.out = args.out or f"results/bench/train{'_peg' if args.task == 'peg' else ''}.json"
     torch.set_num_threads(1)
 
@@ -229,6 +228,7 @@ def main() -> None:
     if args.blocks:  # where a long run's time goes: each block's seconds against its frames
         payload["blocks"] = {
             "dqn": block_times(base),
+            "dqn, denormals kept": block_times(dataclasses.replace(base, flush_denormal=False)),
             "dqn +fused +compile": block_times(dataclasses.replace(base, fused_adam=True, compile=True)),
         }
         if not args.no_sb3:
