@@ -4,6 +4,10 @@ the evidence measures and merging saved comparisons."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -200,3 +204,66 @@ def test_gzipped_results_are_judged_the_same(tmp_path):
     packed = tmp_path / "results.json.gz"
     packed.write_bytes(gzip.compress((tmp_path / "results.json").read_bytes()))
     assert report.load_results(packed) == report.load_results(tmp_path / "results.json")
+
+
+SLOW_PEER = """
+import os, time
+from pathlib import Path
+
+def train(config, make_env=None, make_eval_env=None, resume=None):
+    Path(os.environ["PIDS"], str(os.getpid())).touch()
+    time.sleep(300)
+"""
+DRIVER = """
+from dmm_rl.agents.dqn import DQNConfig
+from dmm_rl.comparison.runner import Peer, run_comparison
+import slow_peer
+
+if __name__ == "__main__":
+    agents = {"slow": Peer(slow_peer.train)}
+    run_comparison(DQNConfig(log_dir=None, progress=False), agents, [0, 1], workers=2)
+"""
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, left unreaped by a container's init, counts as gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: ask the process
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.slow
+def test_the_workers_of_a_killed_comparison_stop(tmp_path):
+    """Killing a comparison (SIGKILL: no cleanup of its own) ends its pool's workers too, instead of leaving
+    them to train on into the runs' checkpoint folders."""
+    (tmp_path / "slow_peer.py").write_text(SLOW_PEER)
+    (tmp_path / "driver.py").write_text(DRIVER)
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    env = {**os.environ, "PIDS": str(pids), "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    driver = subprocess.Popen([sys.executable, str(tmp_path / "driver.py")], env=env, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 180
+        while len(list(pids.iterdir())) < 2:
+            assert driver.poll() is None and time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.2)
+        workers = [int(p.name) for p in pids.iterdir()]
+        assert all(alive(pid) for pid in workers)
+    finally:
+        driver.kill()
+        driver.wait()
+    deadline = time.monotonic() + 20
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [pid for pid in workers if alive(pid)]
+    for pid in left:  # a failing test leaves no sleeping workers behind
+        os.kill(pid, 9)
+    assert not left

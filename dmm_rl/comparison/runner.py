@@ -11,6 +11,8 @@ import dataclasses
 import logging
 import multiprocessing
 import os
+import threading
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -119,7 +121,10 @@ def run_comparison(
         outcomes = [_outcome(*run) for run in tqdm(runs, desc="runs", disable=not show)]
     else:
         outcomes = []
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            workers, mp_context=spawn, initializer=exit_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             futures = [pool.submit(_outcome, *run) for run in runs]
             for future in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not show):
                 outcomes.append(future.result())
@@ -132,6 +137,24 @@ def run_comparison(
         warnings.warn(message, RuntimeWarning, stacklevel=2)
     order = {name: i for i, name in enumerate(agents)}
     return sorted(results, key=lambda r: (order[r.agent], r.seed))
+
+
+def exit_with_parent(parent: int, every_s: float = 1.0) -> None:
+    """A pool worker's initializer: the worker exits once the process that started it (``parent``) is gone.
+
+    A comparison that is killed (``kill PID``, an out-of-memory kill) does not take its pool's workers down
+    with it: each would train its run to the end, writing checkpoints into the folder that a resumed
+    comparison's run of the same (agent, seed) writes too, and its result to no one. A daemon thread polls
+    the parent's pid every ``every_s`` seconds and ends the worker with it (a checkpoint being written is
+    left as a temp folder, which the next save removes).
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def quiet_torchrl() -> None:
