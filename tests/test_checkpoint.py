@@ -330,6 +330,22 @@ def test_fresh_start_over_a_checkpoint_is_refused(saved):
         train(dataclasses.replace(LOOP, max_frames=128, checkpoint_dir=str(saved.parent)))
 
 
+def test_a_second_writer_of_a_run_is_refused_until_the_first_closes(tmp_path):
+    """One process writes a run's checkpoints at a time, from its first save on (a resumed run beside a
+    killed comparison's worker that still trains the same run would move ``latest`` back and forth)."""
+    config = dataclasses.replace(LOOP, max_frames=128, checkpoint_dir=str(tmp_path / "run"))
+    first, second = make_trainer(config), make_trainer(config)
+    try:
+        first.checkpointer.save()
+        with pytest.raises(CheckpointError, match=rf"run: another process \(pid {os.getpid()}\) is writing"):
+            second.checkpointer.save()
+        first.close()
+        checkpoint.lock(tmp_path / "run").close()  # free once the first is closed
+    finally:
+        first.close()
+        second.close()
+
+
 # -- the atomic scheme --------------------------------------------------------------------------------------
 def test_save_is_all_or_nothing_and_keeps_the_newest(tmp_path):
     root = tmp_path / "ck"

@@ -5,13 +5,15 @@ A run's checkpoint root holds::
     ROOT/latest             the name of the current checkpoint (one line, replaced atomically)
     ROOT/ckpt-<step>/       one complete checkpoint: its files and a manifest.json
     ROOT/.tmp-ckpt-<step>-* a save in progress, or one killed mid-way: never read, removed by the next save
+    ROOT/.lock              held (``flock``) by the process writing the root, with its pid
 
 :func:`save` writes every file into a temp dir beside its final name (same filesystem), fsyncs the files,
 writes ``manifest.json`` last (format, version, the caller's metadata, and each file's size and sha256),
 fsyncs the dir, renames it into place, and only then replaces the ``latest`` pointer; older checkpoints are
 deleted after that. So whenever the process dies, ``latest`` names a complete checkpoint.
 :func:`open_checkpoint` checks the format version and every file's size and checksum, and each problem raises
-a :class:`CheckpointError` that names the file. One process writes a root at a time.
+a :class:`CheckpointError` that names the file. One process writes a root at a time: :func:`lock` refuses a
+second one (POSIX; elsewhere unchecked).
 
 The state of an environment's simulator is in no ``state_dict``: :func:`env_state` captures it, from the
 env's own ``env_state()`` / ``load_env_state(state)`` methods when it has them (native TorchRL envs), else by
@@ -22,6 +24,7 @@ result is pickled, so load only checkpoints you trust.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -48,6 +51,35 @@ _NAME = re.compile(r"ckpt-(\d+)")
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and says what is wrong with it."""
+
+
+def lock(root: str | os.PathLike) -> io.TextIOWrapper | None:
+    """Takes ``ROOT/.lock`` for this process (created with the root if missing) and returns it, held until
+    it is closed or the process ends; a root another process holds raises a :class:`CheckpointError` naming
+    that process. Two writers of one root would move its ``latest`` back and forth (a run resumed while the
+    killed comparison's worker still trains it). None where ``fcntl`` is missing (Windows): unchecked."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    file = open(root / ".lock", "a+")  # noqa: SIM115 - held open: the lock lives as long as the file
+    try:
+        fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        file.seek(0)
+        holder = file.read().strip() or "unknown"
+        file.close()
+        raise CheckpointError(
+            f"{root}: another process (pid {holder}) is writing this run's checkpoints; stop it, or give "
+            "this run another checkpoint folder."
+        ) from None
+    file.seek(0)
+    file.truncate()
+    file.write(f"{os.getpid()}\n")
+    file.flush()
+    return file
 
 
 # -- writing ------------------------------------------------------------------------------------------------

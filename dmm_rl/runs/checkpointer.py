@@ -56,10 +56,17 @@ class Checkpointer:
 
     def __init__(self, trainer: Trainer, root: str | os.PathLike, meta: dict, keep: int = 1) -> None:
         self.trainer, self.root, self.meta, self.keep = trainer, Path(root), meta, keep
+        self._lock = None
         if trainer.config.checkpoint_every is not None:  # fail now rather than at the first save
             for env in (trainer.agent.base_env, trainer.eval_env):
                 checkpoint.check_env_state(env)
         trainer.checkpointer = self
+
+    def close(self) -> None:
+        """Lets another process write this run's checkpoints (the trainer's ``close()`` calls it)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     def maybe_save(self) -> None:
         """Saves when a checkpoint is due (every ``config.checkpoint_every`` frames), or the run has
@@ -108,6 +115,8 @@ class Checkpointer:
                 buffer.dumps(folder / "buffer")
 
         frames = self.trainer.result.frames
+        if self._lock is None:  # from the first save on, this run's root is this process's
+            self._lock = checkpoint.lock(self.root)
         return checkpoint.save(self.root, frames, write, {"frames": frames, **self.meta}, keep=self.keep)
 
     def load(self, path: str | os.PathLike) -> Path:

@@ -204,14 +204,16 @@ class Trainer:
         return result
 
     def close(self) -> None:
-        """Stops the agent's collector (and the collection worker), closes the eval env and the logger,
-        gives back torch's threads."""
+        """Stops the agent's collector (and the collection worker), closes the eval env, the logger and the
+        checkpoints' lock, gives back torch's threads."""
         if self.collection is not None:
             self.collection.close()
         self.agent.collector.shutdown()
         self.eval_env.close()
         if self.logger is not None:
             self.logger.close()
+        if self.checkpointer is not None:
+            self.checkpointer.close()
         torch.set_num_threads(self._threads)
 
     def _measure(self, batch) -> None:
