@@ -1,10 +1,11 @@
 """Why the eager gradient step slows down over a long run: denormal numbers in Adam's state.
 
-Trains a real sequential CartPole DQN run (bench_train's settings, eager, torch's default Adam) for
-``--frames`` env steps, then counts the denormal values (nonzero, below float32's smallest normal, 1.2e-38)
-in its parameters and in Adam's moments, and times ``--steps`` optimizer steps from that trained state (the
-gradient of one real batch) with each of torch's Adam implementations: the default on CPU (a loop over the
-parameters, what the eager step uses), ``foreach``, ``fused``, and the default with denormals flushed to zero
+Trains a real sequential CartPole DQN run (bench_train's settings, eager, torch's default Adam, with
+denormals kept, ``flush_denormal=False``, as training ran before it flushed them) for ``--frames`` env
+steps, then counts the denormal values (nonzero, below float32's smallest normal, 1.2e-38) in its parameters
+and in Adam's moments, and times ``--steps`` optimizer steps from that trained state (the gradient of one
+real batch) with each of torch's Adam implementations: the default on CPU (a loop over the parameters, what
+the eager step uses), ``foreach``, ``fused``, and the default with denormals flushed to zero
 (``torch.set_flush_denormal``). The same steps from a fresh state (Adam after one step, no denormals yet)
 give the early-run reference. Each Adam starts from its own copy of the trained state; rounds interleaved,
 the median per step reported. One thread.
@@ -85,9 +86,16 @@ def main() -> None:
     torch.set_num_threads(1)
 
     config = dataclasses.replace(
-        DQNConfig(), seed=args.seed, max_frames=args.frames, eval_every=10**9, target_return=None,
-        test_episodes=0, log_dir=None, progress=False,
-    )  # fmt: skip
+        DQNConfig(),
+        seed=args.seed,
+        max_frames=args.frames,
+        eval_every=10**9,
+        target_return=None,
+        test_episodes=0,
+        log_dir=None,
+        progress=False,
+        flush_denormal=False,
+    )  # fmt: skip  (denormals kept: the state the eager step met before training flushed them)
     trainer = make_trainer(config)
     try:
         trainer.run()

@@ -39,10 +39,13 @@ def flushed_denormals(enabled: bool = True) -> Iterator[None]:
     """Denormal floats flushed to zero in this thread while inside (when ``enabled`` and the CPU can); the
     thread's own setting comes back after.
 
-    Why: a long run leaves a quarter of Adam's moments denormal (below 1.2e-38: the squared gradients of
-    units that stopped learning), and torch's default CPU Adam, the eager step's, then takes about twice as
-    long per step (``recipes/bench_adam.py``). Values that small sit far below Adam's ``eps`` (1e-8), so
-    flushing them leaves the updates as they were: the pinned runs are bit-identical with it.
+    Why: the moving averages of units that stopped learning decay into denormals (after 50k CartPole frames
+    57% of Adam's first moments are; a second moment gets there after ~64k updates at zero gradient), and
+    arithmetic on denormals takes a slow path on many CPUs: on this project's AMD EPYC a square root of a
+    denormal costs ~50x a normal one (``sqrt`` of every second moment is in each Adam step), a multiply 2x;
+    many Intel cores trap every denormal result. Values that small sit far below Adam's ``eps`` (1e-8), so
+    flushing them leaves the updates as they were: the pinned runs, and a 50k-frame run's parameters, are
+    bit-identical with it (``recipes/bench_adam.py`` measures the step on a real run's state).
     """
     before = flushes_denormals()
     if not enabled or before:
