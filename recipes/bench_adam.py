@@ -1,4 +1,4 @@
-"""Why the eager gradient step slows down over a long run: denormal numbers in Adam's state.
+"""Denormal numbers in Adam's state over a long run, and what they cost each of torch's Adam steps.
 
 Trains a real sequential CartPole DQN run (bench_train's settings, eager, torch's default Adam, with
 denormals kept, ``flush_denormal=False``, as training ran before it flushed them) for ``--frames`` env

@@ -1,5 +1,6 @@
-"""Training flushes denormal floats (``RunConfig.flush_denormal``, on by default): the eager Adam keeps its
-speed over a long run, the updates stay what they were, and the caller's own setting comes back."""
+"""Training flushes denormal floats (``RunConfig.flush_denormal``, on by default; a guard against the slow
+path of denormal arithmetic in the eager Adam): the updates stay what they were, and the caller's own
+setting comes back."""
 
 from __future__ import annotations
 
