@@ -214,6 +214,7 @@ def test_a_users_env_runs_through_every_output(tmp_path):
     assert cli.main([*argv, *settings]) == 0
     saved = json.loads((out / "results.json").read_text())
     assert "failure info:broke" in saved["title"] and "range" in saved["title"]
+    assert "(no solve threshold)" in saved["title"]  # no target: no "stop when solved" either
     runs = {r["agent"]: r for r in saved["runs"]}
     assert set(runs) == {"dqn", "dmm", "sb3"} and saved["protocol"]["threshold"] is None
     for r in runs.values():  # a failure ends its episode here, so failures = terminated episodes

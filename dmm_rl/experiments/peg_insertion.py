@@ -353,7 +353,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print("\n" + episode_tables)
     summary = paths["summary"].read_text() + "\n" + episode_tables + "\n"  # below the standard tables
     atomic.write_text(paths["summary"], summary)
-    plot_episodes(results, f"{args.out}/episodes.png", run_title(title, args))
+    plot_episodes(results, f"{args.out}/episodes.png", run_title(title, args, TARGET))
     print("wrote", f"{args.out}/episodes.png")
 
 

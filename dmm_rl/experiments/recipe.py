@@ -168,10 +168,11 @@ def compare(
         **checkpoint_options(args, args.out),
     )
     protocol = Protocol(target, base.frame_budget, baseline=base.algorithm, task=task)
-    return results, report(results, args.out, run_title(title, args), protocol)
+    return results, report(results, args.out, run_title(title, args, target), protocol)
 
 
-def run_title(title: str, args: argparse.Namespace) -> str:
-    """The figures' title: the task's, its budget, stop rule and seeds."""
-    stop = "no stop" if args.no_stop else "stop when solved"
+def run_title(title: str, args: argparse.Namespace, target: float | None) -> str:
+    """The figures' title: the task's, its budget, stop rule and seeds (a task without a solve
+    threshold, ``target`` None, has no stop rule)."""
+    stop = "no solve threshold" if target is None else "no stop" if args.no_stop else "stop when solved"
     return f"{title}, {args.frames} frames ({stop}), seeds {seeds(args)}"
