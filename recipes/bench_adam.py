@@ -44,12 +44,17 @@ def denormal_share(tensors: list[torch.Tensor]) -> float:
     return float(((values != 0) & (values.abs() < TINY)).float().mean())
 
 
+def copies(params: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Leaf copies of ``params`` with copies of their gradients."""
+    out = [p.detach().clone().requires_grad_() for p in params]
+    for c, p in zip(out, params):
+        c.grad = p.grad.clone()
+    return out
+
+
 def adam_from(trained: torch.optim.Adam, params: list[torch.Tensor], **kwargs) -> torch.optim.Adam:
     """A new Adam over copies of ``params`` with ``trained``'s state (its moments and step counts)."""
-    copies = [p.detach().clone().requires_grad_() for p in params]
-    for c, p in zip(copies, params):
-        c.grad = p.grad.clone()
-    adam = torch.optim.Adam(copies, lr=trained.param_groups[0]["lr"], **kwargs)
+    adam = torch.optim.Adam(copies(params), lr=trained.param_groups[0]["lr"], **kwargs)
     adam.load_state_dict(copy.deepcopy(trained.state_dict()))
     for group in adam.param_groups:  # load_state_dict restores the saved flags: set this Adam's own
         group.update(foreach=kwargs.get("foreach"), fused=kwargs.get("fused"))
@@ -110,9 +115,7 @@ def main() -> None:
             "grads": denormal_share([p.grad for p in params]),
             **{key: denormal_share(ts) for key, ts in moments.items()},
         }
-        fresh = torch.optim.Adam([p.detach().clone().requires_grad_() for p in params], lr=config.lr)
-        for c, p in zip(fresh.param_groups[0]["params"], params):
-            c.grad = p.grad.clone()
+        fresh = torch.optim.Adam(copies(params), lr=config.lr)
         fresh.step()  # the state after one step: no denormals yet
         times: dict[str, list[float]] = {}
         for _ in range(args.rounds):
