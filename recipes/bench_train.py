@@ -4,7 +4,7 @@ pre-filled failure memory, and SB3's DQN, interleaved; and the peg task sequenti
     python recipes/bench_train.py --frames 50000 --rounds 3      # where users train: the headline
     python recipes/bench_train.py --frames 6144 --rounds 3       # a short run
     python recipes/bench_train.py --task peg --frames 4000 --rounds 3
-    python recipes/bench_train.py --frames 50000 --rounds 1 --blocks --only "dqn +fused +compile" sb3
+    python recipes/bench_train.py --frames 50000 --rounds 0 --blocks  # each block's time, collection apart
     python recipes/bench_train.py --frames 50000 --rounds 1 --only "dqn, denormals kept" sb3
 
 CartPole: every contender trains CartPole-v1 for ``--frames`` env steps with the same settings (SB3
@@ -17,8 +17,9 @@ processes: a core each); ``dqn, denormals kept`` is the eager step without the t
 denormal floats (``RunConfig.flush_denormal``; see ``bench_adam.py``). DQN-DMM has its memory pre-filled
 with 1e4 and 1e5 CartPole-like failure points, asynchronous with fused Adam, with and without the compiled
 step. ``--blocks`` also times each training block of a sequential run of ``dqn``, ``dqn, denormals kept``,
-``dqn +fused +compile`` and SB3 (the time per block against the frames, in the JSON), to see where a long
-run's time goes. The peg task: the recipe's settings (an env step is a whole MuJoCo motion), sequential vs
+``dqn +fused +compile`` and SB3, its collection and its learning apart (seconds against the frames, in the
+JSON), each run in a fresh process of its own, to see where a long run's time goes (``--rounds 0``: only
+that). The peg task: the recipe's settings (an env step is a whole MuJoCo motion), sequential vs
 asynchronous. Prints env steps/s per contender (median over rounds) and the
 ratios; writes results/bench/train.json (peg: train_peg.json).
 """
@@ -26,8 +27,10 @@ ratios; writes results/bench/train.json (peg: train_peg.json).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import functools
+import multiprocessing
 import statistics
 import tempfile
 import time
@@ -70,42 +73,53 @@ def dmm_rl_run(config: DQNConfig, make_env=None) -> float:
     return train(config, make_env).env_steps_per_s
 
 
-def sb3_block_times(config: DQNConfig) -> list[tuple[int, float]]:
-    """(frames, seconds) of each block of SB3's DQN with the same settings (between its rollouts' ends)."""
+def sb3_block_times(config: DQNConfig) -> list[tuple[int, float, float]]:
+    """(frames, collection seconds, training seconds) of each block of SB3's DQN with the same settings:
+    a rollout, then its gradient steps."""
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback
+
+    torch.set_num_threads(1)
 
     class Blocks(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.times, self.last = [], time.perf_counter()
+            self.times, self.start, self.end = [], None, None
 
         def _on_step(self) -> bool:
             return True
 
-        def _on_rollout_end(self) -> None:
+        def _on_rollout_start(self) -> None:
             now = time.perf_counter()
-            self.times.append((self.num_timesteps, now - self.last))
-            self.last = now
+            if self.end is not None:  # the previous rollout's gradient steps are done
+                self.times.append((self.num_timesteps, self.end - self.start, now - self.end))
+            self.start = now
+
+        def _on_rollout_end(self) -> None:
+            self.end = time.perf_counter()
 
     blocks = Blocks()
     DQN("MlpPolicy", config.env_id, **sb3_kwargs(config)).learn(config.max_frames, callback=blocks)
     return blocks.times
 
 
-def block_times(config: DQNConfig) -> list[tuple[int, float]]:
-    """(frames, seconds) of each collected-and-trained block of a sequential run of ``config``."""
+def block_times(config: DQNConfig) -> list[tuple[int, float, float]]:
+    """(frames, collection seconds, learning seconds) of each block of a sequential run of ``config``: the
+    loop's time between two blocks' learning (collection, counting), and ``learn`` (the buffer, the
+    sample, the gradient steps)."""
     from dmm_rl.agents.dqn import make_trainer
 
+    torch.set_num_threads(1)
     trainer = make_trainer(config)
     times, last = [], time.perf_counter()
     learn = trainer.agent.learn
 
     def timed_learn(data, frames):
         nonlocal last
+        start = time.perf_counter()
         logs = learn(data, frames)
         now = time.perf_counter()
-        times.append((frames, now - last))
+        times.append((frames, start - last, now - start))
         last = now
         return logs
 
@@ -115,6 +129,14 @@ def block_times(config: DQNConfig) -> list[tuple[int, float]]:
     finally:
         trainer.close()
     return times
+
+
+def in_fresh_process(fn, *args):
+    """``fn(*args)`` in a new process of its own (spawned), so that no earlier contender's threads, compiled
+    graphs or heap share it."""
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
+        return pool.submit(fn, *args).result()
 
 
 def sb3_run(config: DQNConfig) -> float:
@@ -176,6 +198,24 @@ def peg_contenders(args: argparse.Namespace) -> dict:
     }
 
 
+def speed_table(speeds: dict[str, list[float]]) -> list[dict]:
+    """Each contender's median env steps/s over the rounds, and its ratios to ``dqn`` and SB3's."""
+    median = {name: statistics.median(v) for name, v in speeds.items()}
+    rows = [
+        {
+            "contender": n,
+            "env_steps_per_s": round(m),
+            "vs_dqn": round(m / median["dqn"], 3),
+            "all_rounds": [round(v) for v in speeds[n]],
+        }
+        for n, m in median.items()
+    ]
+    if "sb3" in median:
+        for row in rows:
+            row["vs_sb3"] = round(median[row["contender"]] / median["sb3"], 3)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -210,34 +250,29 @@ def main() -> None:
                 speeds[name].append(run(r))
                 print(f"round {r} {name}: {speeds[name][-1]:.0f} env steps/s", flush=True)
 
-    median = {name: statistics.median(v) for name, v in speeds.items()}
-    rows = [
-        {
-            "contender": n,
-            "env_steps_per_s": round(m),
-            "vs_dqn": round(m / median["dqn"], 3),
-            "all_rounds": [round(v) for v in speeds[n]],
-        }
-        for n, m in median.items()
-    ]
-    if "sb3" in median:
-        for row in rows:
-            row["vs_sb3"] = round(median[row["contender"]] / median["sb3"], 3)
-    print(format_table(rows))
-    payload = {"task": args.task, "frames": args.frames, "rounds": args.rounds, "rows": rows}
+    payload = {"task": args.task, "frames": args.frames, "rounds": args.rounds}
+    if args.rounds:
+        payload["rows"] = speed_table(speeds)
+        print(format_table(payload["rows"]))
     if args.blocks:  # where a long run's time goes: each block's seconds against its frames
-        payload["blocks"] = {
-            "dqn": block_times(base),
-            "dqn, denormals kept": block_times(dataclasses.replace(base, flush_denormal=False)),
-            "dqn +fused +compile": block_times(dataclasses.replace(base, fused_adam=True, compile=True)),
+        runs = {
+            "dqn": (block_times, base),
+            "dqn, denormals kept": (block_times, dataclasses.replace(base, flush_denormal=False)),
+            "dqn +fused +compile": (
+                block_times,
+                dataclasses.replace(base, fused_adam=True, compile=True),
+            ),
         }
         if not args.no_sb3:
-            payload["blocks"]["sb3"] = sb3_block_times(base)
+            runs["sb3"] = (sb3_block_times, base)
+        payload["blocks"] = {name: in_fresh_process(*run) for name, run in runs.items()}
         for name, times in payload["blocks"].items():
+            times = [t for t in times if t[0] > base.learning_starts]  # the blocks that learn
             tenth = max(1, len(times) // 10)
-            early = statistics.median(t for _, t in times[1 : tenth + 1])
-            late = statistics.median(t for _, t in times[-tenth:])
-            print(f"{name}: a block takes {early * 1000:.0f} ms early, {late * 1000:.0f} ms late")
+            for i, part in ((1, "collection"), (2, "learning")):
+                early = statistics.median(t[i] for t in times[:tenth])
+                late = statistics.median(t[i] for t in times[-tenth:])
+                print(f"{name}: {part} {early * 1000:.0f} ms a block early, {late * 1000:.0f} ms late")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic.write_json(out, payload)
