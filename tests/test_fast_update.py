@@ -85,3 +85,57 @@ def test_every_agent_takes_the_same_fast_step():
     finally:
         sac.collector.shutdown()
         safe.collector.shutdown()
+
+
+def test_a_warm_compiled_step_trusts_its_cache_only_for_the_batches_it_warmed_on(monkeypatch):
+    """After its warm-up a compiled step checks only the guards that tell its graphs apart: the same
+    training bit for bit as checking every guard each step; a batch of a new layout is checked in full
+    (recompiled, not run through the graph traced for 32 rows)."""
+    from dmm_rl.runs import update
+
+    compiled = dataclasses.replace(CONFIG, compile=True)
+    agent, losses = trained(compiled, blocks=2)
+    assert max(agent.step.warm_steps.values()) > update.WARM_STEPS  # it did trust its cache
+    monkeypatch.setattr(update, "WARM_STEPS", 10**9)  # every guard checked at every step
+    checked, checked_losses = trained(compiled, blocks=2)
+    assert losses == checked_losses
+    for p, q in zip(checked.loss.parameters(), agent.loss.parameters()):
+        assert torch.equal(p, q)
+
+    monkeypatch.undo()
+    batch = agent.buffer.sample()[:7]
+    expected = agent.loss(batch.clone())["loss"]  # the eager loss module on the same parameters
+    assert not agent.step.trusts_cache(batch)  # a layout it never warmed on
+    torch.testing.assert_close(agent.step(batch)["loss"], expected, rtol=1e-4, atol=1e-6)
+
+
+def test_a_trusted_call_that_would_recompile_runs_again_with_every_guard_checked():
+    from dmm_rl.runs.update import WARM_STEPS
+
+    def skipping_guards() -> bool:
+        return torch._dynamo.eval_frame._stance.skip_guard_eval_unsafe
+
+    class Refusing(torch.nn.Module):
+        """A compiled loss that a changed setting makes recompile: torch refuses under the stance."""
+
+        def __init__(self, loss, error: str):
+            super().__init__()
+            self.loss, self.error, self.refusals = loss, error, 0
+
+        def forward(self, batch):
+            if skipping_guards():
+                self.refusals += 1
+                raise RuntimeError(self.error)
+            return self.loss(batch)
+
+    agent, _ = trained(dataclasses.replace(CONFIG, compile=True), blocks=1)
+    step, batch = agent.step, agent.buffer.sample()[: CONFIG.batch_size]
+    step.forward = refusing = Refusing(step.forward, "Recompilation triggered with skip_guard_eval_unsafe")
+    out = step(batch)  # trusted, refused, then run with every guard checked
+    assert refusing.refusals == 1 and torch.isfinite(out["loss"])
+    assert not step.warm_steps  # every layout warms up anew
+    for _ in range(WARM_STEPS):
+        step(batch)
+    step.forward = Refusing(step.forward.loss, "another error")
+    with pytest.raises(RuntimeError, match="another error"):  # any other error is the caller's
+        step(batch)

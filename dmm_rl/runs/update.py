@@ -4,7 +4,16 @@ A step is the loss (the sum of the loss module's outputs named by ``terms``), ``
 optional clip of the gradients' norm, the optimizer's step and the target networks' update. With
 ``compile``, ``torch.compile`` compiles the loss module's forward (AOTAutograd compiles its backward with it)
 and the optimizer's step (inductor fuses Adam's element-wise updates; a fused Adam is one kernel already);
-the clip and the target update stay eager. Inductor keeps its compiled graphs on disk
+the clip and the target update stay eager. Once warm (:data:`WARM_STEPS` steps on batches of one layout), the
+compiled loss checks only the guards that told its compiled graphs apart (``torch.compiler.set_stance(
+skip_guard_eval_unsafe=True)``): checking all ~4000 guards of the loss module and the batch's tensordict
+each call took ~12% of a compiled step, and a training loop feeds the same structure every step. A batch of
+another layout (keys, shapes, dtypes, device) is checked in full until it is warm too, so it recompiles
+rather than running a graph traced for another input; a trusted call that would recompile all the same
+(torch refuses to under the stance) runs again with every guard checked. What a trusted call does not see:
+a change to the loss module's own settings after the warm-up (its Python attributes: ``double_dqn``, a new
+loss function); build a new step for those (no agent here changes them during a run).
+Inductor keeps its compiled graphs on disk
 (``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so the compile, about a minute on one core, is
 paid once per machine; a later run loads them in seconds. A compiled step equals the eager one to float
 rounding, not bit for bit (``tests/test_fast_update.py`` states the tolerance); the eager step is what the
@@ -13,10 +22,14 @@ pinned runs pin.
 
 from __future__ import annotations
 
+import collections
+import contextlib
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+
+WARM_STEPS = 3  # compiled steps with every guard checked before only the differentiating ones are
 
 
 def make_adam(params, lr: float, fused: bool) -> torch.optim.Adam:
@@ -49,12 +62,16 @@ class GradientStep:
         self.loss, self.optim, self.terms = loss, optim, tuple(terms)
         self.target_updater, self.grad_clip = target_updater, grad_clip
         fused = any(group.get("fused") for group in optim.param_groups)  # already one kernel: not compiled
+        if compile:
+            getattr(loss, "in_keys", None)  # a loss sets its keys on first use: now, not as a recompile
+        self.compiled = compile
         self.forward = torch.compile(loss, dynamic=False) if compile else loss
         self.optimizer_step = torch.compile(optim.step) if compile and not fused else optim.step
+        self.warm_steps: collections.Counter = collections.Counter()  # batch layout -> its steps so far
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         """One step on ``batch``; returns the loss module's outputs (their graph freed by the backward)."""
-        out = self.forward(batch)
+        out = self.loss_outputs(batch)
         value = out[self.terms[0]]
         for term in self.terms[1:]:
             value = value + out[term]
@@ -62,7 +79,42 @@ class GradientStep:
         value.backward()
         if self.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.grad_clip)
-        self.optimizer_step()
+        self.optimizer_step()  # its compiled frames recompile under the stance: every guard checked
         if self.target_updater is not None:
             self.target_updater.step()
         return out
+
+    def loss_outputs(self, batch: TensorDictBase) -> TensorDictBase:
+        """The loss module's outputs on ``batch``, compiled or eager. A trusted call that would recompile
+        (something beyond the batch's layout changed; torch refuses to recompile under the stance) runs
+        again with every guard checked, and every layout warms up anew."""
+        trusted = self.trusts_cache(batch)
+        try:
+            with cache_lookup(trusted):
+                return self.forward(batch)
+        except RuntimeError as err:  # raised on entering the frame, before the graph ran
+            if not trusted or "skip_guard_eval_unsafe" not in str(err):
+                raise
+            self.warm_steps.clear()
+            return self.forward(batch)
+
+    def trusts_cache(self, batch: TensorDictBase) -> bool:
+        """Whether the compiled calls on ``batch`` may check only the guards that tell the compiled graphs
+        apart: after :data:`WARM_STEPS` steps on batches of its layout (keys, shapes, dtypes, device) with
+        every guard checked."""
+        if not self.compiled:
+            return False
+        layout = (
+            batch.device,
+            tuple(batch.batch_size),
+            tuple((key, value.shape, value.dtype) for key, value in batch.items(True, True)),
+        )
+        self.warm_steps[layout] += 1
+        return self.warm_steps[layout] > WARM_STEPS
+
+
+def cache_lookup(trusted: bool) -> contextlib.AbstractContextManager:
+    """Dynamo's stance for a call: only the differentiating guards when ``trusted``, else all of them."""
+    if not trusted:
+        return contextlib.nullcontext()
+    return torch.compiler.set_stance("default", skip_guard_eval_unsafe=True)
