@@ -14,7 +14,9 @@ evaluation; the contenders run in turn (A B C ... A B C ...) so that the ratios 
 compile, from inductor's on-disk cache after the first run, counts in the run's time: the gradient step's
 loss, backward and optimizer step, ``dmm_rl.runs.update``), ``async`` collects in a worker process (two
 processes: a core each); ``dqn, denormals kept`` is the eager step without the training loop's flush of
-denormal floats (``RunConfig.flush_denormal``; see ``bench_adam.py``). DQN-DMM has its memory pre-filled
+denormal floats (``RunConfig.flush_denormal``; see ``bench_adam.py``); ``..., every guard checked`` is
+the fastest contender with its compiled loss checking all of Dynamo's guards at every step, as it did
+before the step trusted its warm cache (``dmm_rl.runs.update``). DQN-DMM has its memory pre-filled
 with 1e4 and 1e5 CartPole-like failure points, asynchronous with fused Adam, with and without the compiled
 step. ``--blocks`` also times each training block of a sequential run of ``dqn``, ``dqn, denormals kept``,
 ``dqn +fused +compile`` and SB3, its collection and its learning apart (seconds against the frames, in the
@@ -43,6 +45,7 @@ from dmm_rl.agents.dqn import DQNConfig, train
 from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
 from dmm_rl.experiments.cartpole import AGENTS
+from dmm_rl.runs import update
 
 
 def prefilled_memory(n: int, path: Path) -> str:
@@ -180,9 +183,26 @@ def cartpole_contenders(args: argparse.Namespace, base: DQNConfig, tmp: Path) ->
                 contenders[f"dmm@{n:.0e} {name}"] = lambda seed, d=dmm, f=fields: dmm_rl_run(
                     dataclasses.replace(base, seed=seed, dmm=d, **f)
                 )
+    if args.compile:
+        fastest = contenders["dqn async +fused +compile"]
+        contenders["dqn async +fused +compile, every guard checked"] = every_guard_checked(fastest)
     if not args.no_sb3:
         contenders["sb3"] = lambda seed: sb3_run(dataclasses.replace(base, seed=seed))
     return contenders
+
+
+def every_guard_checked(run):
+    """``run`` with its compiled loss checking all of Dynamo's guards at every step, as it did before the
+    step trusted its warm cache (:data:`dmm_rl.runs.update.WARM_STEPS`)."""
+
+    def probe(seed: int) -> float:
+        saved, update.WARM_STEPS = update.WARM_STEPS, 10**12
+        try:
+            return run(seed)
+        finally:
+            update.WARM_STEPS = saved
+
+    return probe
 
 
 def peg_contenders(args: argparse.Namespace) -> dict:
