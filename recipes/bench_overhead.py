@@ -10,8 +10,8 @@ steps (CartPole-v1, 256-256 MLP, batch 64). This script times each part on one t
   one frame of dmm_rl's ``Collector`` (env, transforms and the epsilon-greedy ``QValueActor`` policy);
 * one frame of SB3's ``collect_rollouts`` (its env step and policy);
 * a gradient step: TorchRL's ``DQNLoss`` with ``HardUpdate`` as dmm_rl runs it (and with torch's fused Adam
-  kernel, and with the compiled loss too), the same update written in plain torch on the same network and
-  batch, and SB3's ``DQN.train`` per gradient step.
+  kernel, and with the compiled loss too, trusting its warm cache and checking every guard), the same
+  update written in plain torch on the same network and batch, and SB3's ``DQN.train`` per gradient step.
 
 Prints a table (ms per call, and per 256-step block) and writes JSON: the profile behind the README's
 "Training loop" paragraph, as a command.
@@ -80,15 +80,20 @@ def collector_frame(agent: DQN) -> Callable[[], object]:
     return lambda: agent.buffer.extend(next(frames).reshape(-1))
 
 
-def dqnloss_update(agent: DQN, fused: bool = False, compiled: bool = False) -> Callable[[], object]:
+def dqnloss_update(
+    agent: DQN, fused: bool = False, compiled: bool = False, every_guard: bool = False
+) -> Callable[[], object]:
     """dmm_rl's gradient step as :meth:`dmm_rl.agents.dqn.DQN.learn` runs it: minibatches split from one
     sampled block (the block's sampling is counted, shared by its updates), the run layer's
     :class:`~dmm_rl.runs.update.GradientStep` (``DQNLoss``, Adam, the clip, ``HardUpdate``). ``fused``: with
     torch's fused Adam kernel; ``compiled``: the compiled step of ``DQNConfig(compile=True)`` (compiled
-    before the timing). Both are faster and equal to float rounding, not bit for bit."""
+    before the timing). Both are faster and equal to float rounding, not bit for bit. ``every_guard``: the
+    compiled loss checks all of Dynamo's guards at every call, as before the step trusted its warm cache."""
     c, loss = agent.config, agent.loss
     optim = make_adam(loss.parameters(), c.lr, fused)
     step = GradientStep(loss, optim, ("loss",), agent.target_updater, c.grad_clip, compile=compiled)
+    if every_guard:
+        step.trusts_cache = lambda batch: False
     batches: list = []
 
     def update() -> None:
@@ -184,6 +189,13 @@ def main() -> None:
             UPDATES,
             1,
             warmed(dqnloss_update(trainer.agent, fused=True, compiled=True)),
+        ),
+        (
+            "the same, every guard checked",
+            "update",
+            UPDATES,
+            1,
+            warmed(dqnloss_update(trainer.agent, fused=True, compiled=True, every_guard=True)),
         ),
         ("plain torch update, same net", "update", UPDATES, 1, plain_torch_update(trainer.agent)),
         ("SB3 DQN.train update", "update", UPDATES, 1, sb3_update),
