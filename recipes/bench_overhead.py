@@ -20,6 +20,7 @@ Prints a table (ms per call, and per 256-step block) and writes JSON: the profil
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import statistics
 import time
@@ -34,7 +35,7 @@ from dmm_rl import atomic
 from dmm_rl.agents.dqn import DQN, DQNConfig, make_trainer
 from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
-from dmm_rl.runs.update import GradientStep, make_adam
+from dmm_rl.runs.update import GradientStep, every_guard_checked, make_adam
 
 STEPS, UPDATES = 256, 128  # one training block
 
@@ -92,14 +93,14 @@ def dqnloss_update(
     c, loss = agent.config, agent.loss
     optim = make_adam(loss.parameters(), c.lr, fused)
     step = GradientStep(loss, optim, ("loss",), agent.target_updater, c.grad_clip, compile=compiled)
-    if every_guard:
-        step.trusts_cache = lambda batch: False
+    checking = every_guard_checked if every_guard else contextlib.nullcontext
     batches: list = []
 
     def update() -> None:
         if not batches:
             batches.extend(agent.buffer.sample().split(c.batch_size))
-        step(batches.pop())
+        with checking():
+            step(batches.pop())
 
     return update
 

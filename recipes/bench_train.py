@@ -45,7 +45,7 @@ from dmm_rl.agents.dqn import DQNConfig, train
 from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
 from dmm_rl.experiments.cartpole import AGENTS
-from dmm_rl.runs import update
+from dmm_rl.runs.update import every_guard_checked
 
 
 def prefilled_memory(n: int, path: Path) -> str:
@@ -185,22 +185,19 @@ def cartpole_contenders(args: argparse.Namespace, base: DQNConfig, tmp: Path) ->
                 )
     if args.compile:
         fastest = contenders["dqn async +fused +compile"]
-        contenders["dqn async +fused +compile, every guard checked"] = every_guard_checked(fastest)
+        contenders["dqn async +fused +compile, every guard checked"] = with_every_guard_checked(fastest)
     if not args.no_sb3:
         contenders["sb3"] = lambda seed: sb3_run(dataclasses.replace(base, seed=seed))
     return contenders
 
 
-def every_guard_checked(run):
+def with_every_guard_checked(run):
     """``run`` with its compiled loss checking all of Dynamo's guards at every step, as it did before the
-    step trusted its warm cache (:data:`dmm_rl.runs.update.WARM_STEPS`)."""
+    step trusted its warm cache (:func:`dmm_rl.runs.update.every_guard_checked`)."""
 
     def probe(seed: int) -> float:
-        saved, update.WARM_STEPS = update.WARM_STEPS, 10**12
-        try:
+        with every_guard_checked():
             return run(seed)
-        finally:
-            update.WARM_STEPS = saved
 
     return probe
 

@@ -87,7 +87,7 @@ def test_every_agent_takes_the_same_fast_step():
         safe.collector.shutdown()
 
 
-def test_a_warm_compiled_step_trusts_its_cache_only_for_the_batches_it_warmed_on(monkeypatch):
+def test_a_warm_compiled_step_trusts_its_cache_only_for_the_batches_it_warmed_on():
     """After its warm-up a compiled step checks only the guards that tell its graphs apart: the same
     training bit for bit as checking every guard each step; a batch of a new layout is checked in full
     (recompiled, not run through the graph traced for 32 rows)."""
@@ -96,13 +96,16 @@ def test_a_warm_compiled_step_trusts_its_cache_only_for_the_batches_it_warmed_on
     compiled = dataclasses.replace(CONFIG, compile=True)
     agent, losses = trained(compiled, blocks=2)
     assert max(agent.step.warm_steps.values()) > update.WARM_STEPS  # it did trust its cache
-    monkeypatch.setattr(update, "WARM_STEPS", 10**9)  # every guard checked at every step
-    checked, checked_losses = trained(compiled, blocks=2)
+    with update.every_guard_checked():  # every guard checked at every step
+        checked, checked_losses = trained(compiled, blocks=2)
+    warm = agent.buffer.sample()[: CONFIG.batch_size]
+    with update.every_guard_checked():
+        assert not agent.step.trusts_cache(warm)
+    assert agent.step.trusts_cache(warm)
     assert losses == checked_losses
     for p, q in zip(checked.loss.parameters(), agent.loss.parameters()):
         assert torch.equal(p, q)
 
-    monkeypatch.undo()
     batch = agent.buffer.sample()[:7]
     expected = agent.loss(batch.clone())["loss"]  # the eager loss module on the same parameters
     assert not agent.step.trusts_cache(batch)  # a layout it never warmed on

@@ -24,12 +24,25 @@ from __future__ import annotations
 
 import collections
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
 
 WARM_STEPS = 3  # compiled steps with every guard checked before only the differentiating ones are
+_trust_warm_caches = True  # False inside every_guard_checked()
+
+
+@contextlib.contextmanager
+def every_guard_checked() -> Iterator[None]:
+    """Inside, every compiled step checks all of Dynamo's guards at every call, as before the steps trusted
+    their warm caches: the reference that benchmarks and tests hold the trusted step against."""
+    global _trust_warm_caches
+    saved, _trust_warm_caches = _trust_warm_caches, False
+    try:
+        yield
+    finally:
+        _trust_warm_caches = saved
 
 
 def make_adam(params, lr: float, fused: bool) -> torch.optim.Adam:
@@ -110,7 +123,7 @@ class GradientStep:
             tuple((key, value.shape, value.dtype) for key, value in batch.items(True, True)),
         )
         self.warm_steps[layout] += 1
-        return self.warm_steps[layout] > WARM_STEPS
+        return _trust_warm_caches and self.warm_steps[layout] > WARM_STEPS
 
 
 def cache_lookup(trusted: bool) -> contextlib.AbstractContextManager:
