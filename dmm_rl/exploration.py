@@ -11,6 +11,9 @@ with ``P`` the failure memory's penalty of each discrete action. An empty memory
 the uniform draw back; a large ``beta`` never explores an action whose (s, a) is a recorded failure while
 another is clear. With the memory's ``kernel="donut"`` and ``beta < 0`` the draw is pulled towards the ring
 around past failures, as in Grollman & Billard's donut.
+
+:class:`EGreedy` is TorchRL's ``EGreedyModule`` with its schedule advanced by a whole batch in one write;
+every epsilon-greedy module of dmm_rl's agents builds on it.
 """
 
 from __future__ import annotations
@@ -27,7 +30,40 @@ from dmm_rl.memory import FailureMemory
 from dmm_rl.penalty import ActionSpace, FailurePenalty
 
 
-class FailureAwareEGreedy(EGreedyModule):
+class EGreedy(EGreedyModule):
+    """TorchRL's ``EGreedyModule``, whose ``step(frames)`` advances epsilon by ``frames`` in one write.
+
+    ``EGreedyModule.step`` runs one tensor update per frame (8 ms for a 256-frame batch, in the learner and
+    again in an asynchronous collection worker); this one repeats the same arithmetic (each frame's
+    ``max(eps_end, eps - (eps_init - eps_end) / annealing_num_steps)`` in the buffers' dtypes) on NumPy
+    scalars, so epsilon is bit for bit ``EGreedyModule``'s, and stops once epsilon no longer changes.
+
+    Examples:
+        >>> from torchrl.data import OneHot
+        >>> explore = EGreedy(OneHot(2), eps_init=1.0, eps_end=0.1, annealing_num_steps=1000)
+        >>> explore.step(500)
+        >>> round(float(explore.eps), 4)
+        0.55
+    """
+
+    def step(self, frames: int = 1) -> None:
+        """Advances the epsilon schedule by ``frames`` env steps."""
+        end, eps = _scalar(self.eps_end), _scalar(self.eps)
+        decrement = _scalar((self.eps_init - self.eps_end) / self.annealing_num_steps)
+        for _ in range(frames):
+            new = eps.dtype.type(max(end, eps - decrement))
+            if new == eps:  # a fixed point: every later frame gives it again
+                break
+            eps = new
+        self.eps.fill_(float(eps))
+
+
+def _scalar(tensor: torch.Tensor):
+    """A one-element tensor as a NumPy scalar of its dtype."""
+    return tensor.detach().cpu().numpy()[()]
+
+
+class FailureAwareEGreedy(EGreedy):
     """``EGreedyModule`` with exploratory actions drawn with probability ``exp(-beta * P(s, a))``.
 
     Args:

@@ -13,7 +13,7 @@ from torchrl.modules import EGreedyModule
 
 from dmm_rl import DMMReward, FailureMemory
 from dmm_rl.agents.dqn import DMMConfig, DQNConfig, make_trainer
-from dmm_rl.exploration import FailureAwareEGreedy
+from dmm_rl.exploration import EGreedy, FailureAwareEGreedy
 from dmm_rl.penalty import ActionSpace, FailurePenalty
 
 ONE_HOT = OneHot(2)
@@ -221,7 +221,7 @@ class trainer:
 
 def test_trainer_wires_the_variants():
     plain = trainer(None)
-    assert type(plain.explore) is EGreedyModule
+    assert type(plain.explore) is EGreedy
     assert plain.collector.init_random_frames == 1024
     plain.close()
 
@@ -404,3 +404,17 @@ def test_potential_on_continuous_actions_in_a_replay_buffer():
     buffer.append_transform(DMMReward(memory, lam=1.0, shaping="potential", gamma=1.0, action_spec=box))
     buffer.extend(data)
     assert torch.allclose(buffer.sample()["next", "reward"], torch.ones(4, 1))
+
+
+@pytest.mark.parametrize(
+    "schedule", [(1.0, 0.05, 10_000), (1.0, 0.1, 1000), (0.3, 0.3, 50), (1.0, 0.0, 7), (0.9, 0.01, 333)]
+)
+def test_egreedy_anneals_bit_for_bit_as_torchrl(schedule):
+    """A whole batch's step at once is epsilon as TorchRL's per-frame loop leaves it, through the end of
+    the schedule and past it, for any split of the frames."""
+    ours, torchrl = EGreedy(OneHot(2), *schedule), EGreedyModule(OneHot(2), *schedule)
+    for frames in [1, 7, 256, 0, 3000, 256, 9000, 1]:
+        ours.step(frames)
+        torchrl.step(frames)
+        assert ours.eps.dtype == torchrl.eps.dtype
+        assert ours.eps.item() == torchrl.eps.item(), frames

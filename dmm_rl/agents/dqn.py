@@ -32,7 +32,7 @@ from dmm_rl.agents.dmm import (
     make_training_env,
     shielded_eval_env,
 )
-from dmm_rl.exploration import FailureAwareEGreedy
+from dmm_rl.exploration import EGreedy, FailureAwareEGreedy
 from dmm_rl.greedy import FirstMaxQValueActor
 from dmm_rl.memory import FailureMemory
 from dmm_rl.runs import run
@@ -93,12 +93,12 @@ class DQNConfig(RunConfig):
 
 # -- the pieces ---------------------------------------------------------------------------------------------
 def make_exploration(config: DQNConfig, spec, memory: FailureMemory | None) -> EGreedyModule:
-    """TorchRL's ``EGreedyModule`` (drawing inside the shield's action mask when the run has one), or the
-    failure-aware one when ``config.dmm.explore_beta`` is set; the failure-aware one also draws the
-    collector's initial random frames (``random_frames``)."""
+    """TorchRL's ``EGreedyModule`` (:class:`~dmm_rl.exploration.EGreedy`: drawing inside the shield's action
+    mask when the run has one), or the failure-aware one when ``config.dmm.explore_beta`` is set; the
+    failure-aware one also draws the collector's initial random frames (``random_frames``)."""
     c, schedule = config, (config.eps_init, config.eps_end, config.eps_decay_frames)
     if c.dmm is None or c.dmm.explore_beta is None:
-        return EGreedyModule(spec, *schedule, action_mask_key=mask_key(c))
+        return EGreedy(spec, *schedule, action_mask_key=mask_key(c))
     return FailureAwareEGreedy(spec, memory, c.dmm.explore_beta, *schedule, random_frames=random_frames(c))
 
 

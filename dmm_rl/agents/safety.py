@@ -37,6 +37,7 @@ from torchrl.objectives import DQNLoss, HardUpdate
 
 from dmm_rl import validation
 from dmm_rl.agents.dqn import DQN, DQNConfig, as_variant, random_frames
+from dmm_rl.exploration import EGreedy
 from dmm_rl.failure_log import load_failures
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.runs import run
@@ -138,10 +139,11 @@ class RiskFilter(TensorDictModuleBase):
         return tensordict
 
 
-class SafeEGreedy(EGreedyModule):
-    """TorchRL's ``EGreedyModule`` whose exploratory actions are drawn uniformly among the actions that
-    :class:`RiskFilter` allows (``safe_key``); it also draws the first ``random_frames`` frames so (a
-    collector's ``init_random_frames`` would draw them uniformly among all actions)."""
+class SafeEGreedy(EGreedy):
+    """TorchRL's ``EGreedyModule`` (:class:`~dmm_rl.exploration.EGreedy`) whose exploratory actions are
+    drawn uniformly among the actions that :class:`RiskFilter` allows (``safe_key``); it also draws the
+    first ``random_frames`` frames so (a collector's ``init_random_frames`` would draw them uniformly among
+    all actions)."""
 
     def __init__(
         self,

@@ -1,24 +1,23 @@
 """GradientStep: one gradient step of a TorchRL loss module, the same for every agent, eager or compiled.
 
 A step is the loss (the sum of the loss module's outputs named by ``terms``), ``zero_grad``, ``backward``, an
-optional clip of the gradients' norm, the optimizer's step and the target networks' update. With
-``compile``, ``torch.compile`` compiles the loss module's forward (AOTAutograd compiles its backward with it)
-and the optimizer's step (inductor fuses Adam's element-wise updates; a fused Adam is one kernel already);
-the clip and the target update stay eager. Once warm (:data:`WARM_STEPS` steps on batches of one layout), the
-compiled loss checks only the guards that told its compiled graphs apart (``torch.compiler.set_stance(
-skip_guard_eval_unsafe=True)``): checking all ~4000 guards of the loss module and the batch's tensordict
-each call took a sixth of a compiled update (2.82 vs 2.33 ms, ``recipes/bench_overhead.py``), and a
-training loop feeds the same structure every step. A batch of another layout (keys, shapes, dtypes, device)
-is checked in full until it is warm too, so it recompiles rather than running a graph traced for another
-input; a trusted call that would recompile all the same (torch refuses to under the stance) runs again with
-every guard checked. What a trusted call does not see: a change to the loss module's own settings after the
-warm-up (its Python attributes: ``double_dqn``, a new loss function); build a new step for those (no agent
-here changes them during a run). Inductor keeps its compiled graphs on disk
+optional clip of the gradients' norm (:func:`clip_grad_norm`), the optimizer's step and the target networks'
+update. With ``compile``, ``torch.compile`` compiles the loss module's forward (AOTAutograd compiles its
+backward with it) and the optimizer's step (inductor fuses Adam's element-wise updates; a fused Adam is one
+kernel already); the clip and the target update stay eager. Once warm (:data:`WARM_STEPS` steps on batches of
+one layout), the compiled loss checks only the guards that told its compiled graphs apart
+(``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``): checking all ~4000 guards of the loss module
+and the batch's tensordict each call took a sixth of a compiled update (2.82 vs 2.33 ms,
+``recipes/bench_overhead.py``), and a training loop feeds the same structure every step. A batch of another
+layout (keys, shapes, dtypes, device) is checked in full until it is warm too, so it recompiles rather than
+running a graph traced for another input; a trusted call that would recompile all the same (torch refuses to
+under the stance) runs again with every guard checked. What a trusted call does not see: a change to the loss
+module's own settings after the warm-up (its Python attributes: ``double_dqn``, a new loss function); build a
+new step for those (no agent here changes them during a run). Inductor keeps its compiled graphs on disk
 (``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so the compile, about a minute on one core, is
 paid once per machine; a later run loads them in seconds. A compiled step equals the eager one to float
 rounding, not bit for bit (``tests/test_fast_update.py`` states the tolerance); the eager step is what the
-pinned runs pin.
-"""
+pinned runs pin."""
 
 from __future__ import annotations
 
@@ -91,7 +90,7 @@ class GradientStep:
         self.optim.zero_grad(set_to_none=True)
         value.backward()
         if self.grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.grad_clip)
+            clip_grad_norm(list(self.loss.parameters()), self.grad_clip)
         self.optimizer_step()  # its compiled frames recompile under the stance: every guard checked
         if self.target_updater is not None:
             self.target_updater.step()
@@ -124,6 +123,25 @@ class GradientStep:
         )
         self.warm_steps[layout] += 1
         return _trust_warm_caches and self.warm_steps[layout] > WARM_STEPS
+
+
+@torch.no_grad()
+def clip_grad_norm(parameters: Sequence[torch.Tensor], max_norm: float) -> None:
+    """``torch.nn.utils.clip_grad_norm_(parameters, max_norm)`` (the 2-norm), by torch's own operations and
+    so bit for bit, without its grouping of the tensors by device and dtype at every call when they share
+    one (CPU or CUDA): 0.05 vs 0.15 ms a step on one CPU thread, a twentieth of a compiled update. Mixed
+    devices or dtypes, or other tensors, go to torch's function."""
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return
+    first = grads[0]
+    if first.device.type not in ("cpu", "cuda") or any(
+        type(g) is not torch.Tensor or g.device != first.device or g.dtype != first.dtype for g in grads
+    ):
+        torch.nn.utils.clip_grad_norm_(parameters, max_norm)
+        return
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
+    torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
 
 
 def cache_lookup(trusted: bool) -> contextlib.AbstractContextManager:
