@@ -9,6 +9,10 @@ steps (CartPole-v1, 256-256 MLP, batch 64). This script times each part on one t
 * an env step: raw gymnasium, TorchRL's ``GymEnv``, ``GymEnv`` + ``RewardSum`` (as dmm_rl trains), and
   one frame of dmm_rl's ``Collector`` (env, transforms and the epsilon-greedy ``QValueActor`` policy);
 * one frame of SB3's ``collect_rollouts`` (its env step and policy);
+* the epsilon schedule's step over a batch, TorchRL's ``EGreedyModule`` and dmm_rl's ``EGreedy`` (the
+  same epsilon, bit for bit), per frame;
+* the clip of the gradients' norm, torch's ``clip_grad_norm_`` and dmm_rl's ``clip_grad_norm`` (the same
+  gradients, bit for bit), per gradient step;
 * a gradient step: TorchRL's ``DQNLoss`` with ``HardUpdate`` as dmm_rl runs it (and with torch's fused Adam
   kernel, and with the compiled loss too, trusting its warm cache and checking every guard), the same
   update written in plain torch on the same network and batch, and SB3's ``DQN.train`` per gradient step.
@@ -29,13 +33,16 @@ from pathlib import Path
 
 import gymnasium
 import torch
+from torchrl.data import OneHot
 from torchrl.envs import EnvBase, GymEnv, RewardSum, TransformedEnv
+from torchrl.modules import EGreedyModule
 
 from dmm_rl import atomic
 from dmm_rl.agents.dqn import DQN, DQNConfig, make_trainer
 from dmm_rl.agents.sb3_peer import sb3_kwargs
 from dmm_rl.compare import format_table
-from dmm_rl.runs.update import GradientStep, every_guard_checked, make_adam
+from dmm_rl.exploration import EGreedy
+from dmm_rl.runs.update import GradientStep, clip_grad_norm, every_guard_checked, make_adam
 
 STEPS, UPDATES = 256, 128  # one training block
 
@@ -103,6 +110,21 @@ def dqnloss_update(
             step(batches.pop())
 
     return update
+
+
+def epsilon_step(module: type[EGreedyModule]) -> Callable[[], object]:
+    """A batch's step of ``module``'s epsilon schedule, on a schedule that this benchmark never takes to its
+    end (1e6 frames) and whose every frame moves epsilon."""
+    explore = module(OneHot(2), 1.0, 0.05, 10**6)
+    return lambda: explore.step(STEPS)
+
+
+def gradient_clip(agent: DQN, clip: Callable) -> Callable[[], object]:
+    """``clip`` of the loss's gradients (set by one backward) to the run's norm."""
+    params = list(agent.loss.parameters())
+    for p in params:
+        p.grad = torch.randn_like(p)
+    return lambda: clip(params, agent.config.grad_clip)
 
 
 def warmed(fn: Callable[[], object], calls: int = 3) -> Callable[[], object]:
@@ -182,6 +204,16 @@ def main() -> None:
         ),
         ("dmm_rl Collector frame (env + policy)", "collection", 1, STEPS, collector_frame(trainer.agent)),
         ("SB3 collect_rollouts frame", "collection", 1, STEPS, sb3_frames),
+        ("TorchRL EGreedyModule.step, per frame", "collection", 20, STEPS, epsilon_step(EGreedyModule)),
+        ("dmm_rl EGreedy.step, per frame", "collection", 20, STEPS, epsilon_step(EGreedy)),
+        (
+            "torch clip_grad_norm_",
+            "update",
+            UPDATES,
+            1,
+            gradient_clip(trainer.agent, torch.nn.utils.clip_grad_norm_),
+        ),
+        ("dmm_rl clip_grad_norm", "update", UPDATES, 1, gradient_clip(trainer.agent, clip_grad_norm)),
         ("dmm_rl DQNLoss update", "update", UPDATES, 1, dqnloss_update(trainer.agent)),
         ("DQNLoss update, fused Adam", "update", UPDATES, 1, dqnloss_update(trainer.agent, fused=True)),
         (
