@@ -33,7 +33,7 @@ from dmm_rl.penalty import ActionSpace, FailurePenalty
 class EGreedy(EGreedyModule):
     """TorchRL's ``EGreedyModule``, whose ``step(frames)`` advances epsilon by ``frames`` in one write.
 
-    ``EGreedyModule.step`` runs one tensor update per frame (8 ms for a 256-frame batch, in the learner and
+    ``EGreedyModule.step`` runs one tensor update per frame (5-8 ms for a 256-frame batch, in the learner and
     again in an asynchronous collection worker); this one repeats the same arithmetic (each frame's
     ``max(eps_end, eps - (eps_init - eps_end) / annealing_num_steps)`` in the buffers' dtypes) on NumPy
     scalars, so epsilon is bit for bit ``EGreedyModule``'s, and stops once epsilon no longer changes.

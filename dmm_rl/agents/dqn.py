@@ -93,8 +93,8 @@ class DQNConfig(RunConfig):
 
 # -- the pieces ---------------------------------------------------------------------------------------------
 def make_exploration(config: DQNConfig, spec, memory: FailureMemory | None) -> EGreedyModule:
-    """TorchRL's ``EGreedyModule`` (:class:`~dmm_rl.exploration.EGreedy`: drawing inside the shield's action
-    mask when the run has one), or the failure-aware one when ``config.dmm.explore_beta`` is set; the
+    """TorchRL's ``EGreedyModule`` as :class:`~dmm_rl.exploration.EGreedy` (drawing inside the shield's
+    action mask when the run has one), or the failure-aware one when ``config.dmm.explore_beta`` is set; the
     failure-aware one also draws the collector's initial random frames (``random_frames``)."""
     c, schedule = config, (config.eps_init, config.eps_end, config.eps_decay_frames)
     if c.dmm is None or c.dmm.explore_beta is None:

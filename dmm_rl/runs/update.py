@@ -6,18 +6,18 @@ update. With ``compile``, ``torch.compile`` compiles the loss module's forward (
 backward with it) and the optimizer's step (inductor fuses Adam's element-wise updates; a fused Adam is one
 kernel already); the clip and the target update stay eager. Once warm (:data:`WARM_STEPS` steps on batches of
 one layout), the compiled loss checks only the guards that told its compiled graphs apart
-(``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``): checking all ~4000 guards of the loss module
-and the batch's tensordict each call took a sixth of a compiled update (2.82 vs 2.33 ms,
-``recipes/bench_overhead.py``), and a training loop feeds the same structure every step. A batch of another
-layout (keys, shapes, dtypes, device) is checked in full until it is warm too, so it recompiles rather than
-running a graph traced for another input; a trusted call that would recompile all the same (torch refuses to
-under the stance) runs again with every guard checked. What a trusted call does not see: a change to the loss
-module's own settings after the warm-up (its Python attributes: ``double_dqn``, a new loss function); build a
-new step for those (no agent here changes them during a run). Inductor keeps its compiled graphs on disk
-(``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so the compile, about a minute on one core, is
-paid once per machine; a later run loads them in seconds. A compiled step equals the eager one to float
-rounding, not bit for bit (``tests/test_fast_update.py`` states the tolerance); the eager step is what the
-pinned runs pin."""
+(``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``): checking all ~4000 guards of the loss module and
+the batch's tensordict each call took a sixth of a compiled update on one machine (2.82 vs 2.33 ms) and a
+tenth on a faster one (2.08 vs 1.90 ms; ``recipes/bench_overhead.py``), and a training loop feeds the same
+structure every step. A batch of another layout (keys, shapes, dtypes, device) is checked in full until it is
+warm too, so it recompiles rather than running a graph traced for another input; a trusted call that would
+recompile all the same (torch refuses to under the stance) runs again with every guard checked. What a trusted
+call does not see: a change to the loss module's own settings after the warm-up (its Python attributes:
+``double_dqn``, a new loss function); build a new step for those (no agent here changes them during a run).
+Inductor keeps its compiled graphs on disk (``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so
+the compile, about a minute on one core, is paid once per machine; a later run loads them in seconds. A
+compiled step equals the eager one to float rounding, not bit for bit (``tests/test_fast_update.py`` states
+the tolerance); the eager step is what the pinned runs pin."""
 
 from __future__ import annotations
 
