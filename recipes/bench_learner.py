@@ -1,15 +1,17 @@
 """Where the learner's time goes: each part of a compiled run's learning timed, asynchronous and sequential,
 and the compiled update alone, trusting its warm cache and checking every guard.
 
-    python recipes/bench_learner.py                 # 30k frames per run, 4 turns of 500 updates
-    python recipes/bench_learner.py --frames 50000
+    python recipes/bench_learner.py                 # 30k frames per run, 2 rounds, 4 turns of 500 updates
+    python recipes/bench_learner.py --frames 50000 --rounds 3
 
 CartPole, SB3 rl-zoo's settings (as ``bench_train.py``), fused Adam and the compiled step (``--fast``). Each
 run is timed by wrapping the parts of its loop: the learner's block (``DQN.learn``), its updates
 (``GradientStep``), the replay buffer's ``sample`` and ``extend``, the exploration schedule's step and, in the
-asynchronous run, the wait for the collection worker's next batch; the medians are over the blocks that
-learn. Then the compiled update alone (``bench_overhead.py``'s), trusting its warm cache and checking every
-guard, in turns of 500 updates. Prints the tables and writes results/bench/learner.json.
+asynchronous run, the wait for the collection worker's next batch; the medians are over the blocks that learn.
+The two runs take turns going first (round 0 asynchronous first, round 1 sequential first, ...): the first run
+in a process measured slower updates than the later ones. Then the compiled update alone
+(``bench_overhead.py``'s), trusting its warm cache and checking every guard, in turns of 500 updates. Prints
+the tables and writes results/bench/learner.json.
 """
 
 from __future__ import annotations
@@ -79,6 +81,12 @@ def run_parts(config: DQNConfig) -> dict:
     return row
 
 
+def median_of(values: list) -> float | None:
+    """The median of the values that were measured (a sequential run has no wait for a worker)."""
+    measured = [v for v in values if v is not None]
+    return round(statistics.median(measured), 3) if measured else None
+
+
 def update_alone(turns: int, calls: int) -> dict:
     """The compiled update (fused Adam), trusting its warm cache and checking every guard, in interleaved
     turns of ``calls``: the median ms per update of each."""
@@ -110,22 +118,49 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--frames", type=int, default=30_000)
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of the two runs, order alternating")
     parser.add_argument("--turns", type=int, default=4)
     parser.add_argument("--out", default="results/bench/learner.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
     base = dataclasses.replace(timed(DQNConfig(), args.frames), fused_adam=True, compile=True)
-    runs = [
-        {"run": "async +fused +compile", **run_parts(dataclasses.replace(base, async_collection=True))},
-        {"run": "+fused +compile (sequential)", **run_parts(base)},
+    contenders = [
+        ("async +fused +compile", dataclasses.replace(base, async_collection=True)),
+        ("+fused +compile (sequential)", base),
     ]
+    runs = []
+    for round_ in range(args.rounds):
+        order = contenders if round_ % 2 == 0 else contenders[::-1]
+        for place, (name, config) in enumerate(order):
+            runs.append({"run": name, "round": round_, "place in process": place, **run_parts(config)})
     print(format_table(runs))
+    medians = [
+        {
+            "run": name,
+            **{
+                key: median_of([r[key] for r in runs if r["run"] == name])
+                for key in runs[0]
+                if key not in ("run", "round", "place in process")
+            },
+        }
+        for name, _ in contenders
+    ]
+    print(format_table(medians))
     alone = update_alone(args.turns, 500)
     print(format_table([{"compiled update alone": k, "ms per update": v} for k, v in alone.items()]))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_json(out, {"frames": args.frames, "runs": runs, "update_alone": alone})
+    atomic.write_json(
+        out,
+        {
+            "frames": args.frames,
+            "rounds": args.rounds,
+            "runs": runs,
+            "medians": medians,
+            "update_alone": alone,
+        },
+    )
     print("wrote", out)
 
 
