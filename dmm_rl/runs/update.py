@@ -4,20 +4,21 @@ A step is the loss (the sum of the loss module's outputs named by ``terms``), ``
 optional clip of the gradients' norm (:func:`clip_grad_norm`), the optimizer's step and the target networks'
 update. With ``compile``, ``torch.compile`` compiles the loss module's forward (AOTAutograd compiles its
 backward with it) and the optimizer's step (inductor fuses Adam's element-wise updates; a fused Adam is one
-kernel already); the clip and the target update stay eager. Once warm (:data:`WARM_STEPS` steps on batches of
-one layout), the compiled loss checks only the guards that told its compiled graphs apart
-(``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``): checking all ~4000 guards of the loss module and
-the batch's tensordict each call took a sixth of a compiled update on one machine (2.82 vs 2.33 ms) and a
-tenth on a faster one (2.08 vs 1.90 ms; ``recipes/bench_overhead.py``), and a training loop feeds the same
-structure every step. A batch of another layout (keys, shapes, dtypes, device) is checked in full until it is
-warm too, so it recompiles rather than running a graph traced for another input; a trusted call that would
-recompile all the same (torch refuses to under the stance) runs again with every guard checked. What a trusted
-call does not see: a change to the loss module's own settings after the warm-up (its Python attributes:
-``double_dqn``, a new loss function); build a new step for those (no agent here changes them during a run).
-Inductor keeps its compiled graphs on disk (``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so
-the compile, about a minute on one core, is paid once per machine; a later run loads them in seconds. A
-compiled step equals the eager one to float rounding, not bit for bit (``tests/test_fast_update.py`` states
-the tolerance); the eager step is what the pinned runs pin."""
+kernel already, called directly by :class:`FusedAdamStep`, eager or compiled); the clip and the target update
+stay eager. Once warm (:data:`WARM_STEPS` steps on batches of one layout), the compiled loss checks only the
+guards that told its compiled graphs apart (``torch.compiler.set_stance(skip_guard_eval_unsafe=True)``):
+checking all ~4000 guards of the loss module and the batch's tensordict each call took a sixth of a compiled
+update on one machine (2.82 vs 2.33 ms) and a tenth on a faster one (2.08 vs 1.90 ms;
+``recipes/bench_overhead.py``), and a training loop feeds the same structure every step. A batch of another
+layout (keys, shapes, dtypes, device) is checked in full until it is warm too, so it recompiles rather than
+running a graph traced for another input; a trusted call that would recompile all the same (torch refuses to
+under the stance) runs again with every guard checked. What a trusted call does not see: a change to the loss
+module's own settings after the warm-up (its Python attributes: ``double_dqn``, a new loss function); build a
+new step for those (no agent here changes them during a run). Inductor keeps its compiled graphs on disk
+(``TORCHINDUCTOR_CACHE_DIR``, default under the temp folder), so the compile, about a minute on one core, is
+paid once per machine; a later run loads them in seconds. A compiled step equals the eager one to float
+rounding, not bit for bit (``tests/test_fast_update.py`` states the tolerance); the eager step is what the
+pinned runs pin."""
 
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import contextlib
 from collections.abc import Iterator, Sequence
 
 import torch
+import torch.optim.optimizer as optimizer_hooks
 from tensordict import TensorDictBase
 
 WARM_STEPS = 3  # compiled steps with every guard checked before only the differentiating ones are
@@ -78,7 +80,10 @@ class GradientStep:
             getattr(loss, "in_keys", None)  # a loss sets its keys on first use: now, not as a recompile
         self.compiled = compile
         self.forward = torch.compile(loss, dynamic=False) if compile else loss
-        self.optimizer_step = torch.compile(optim.step) if compile and not fused else optim.step
+        if fused:
+            self.optimizer_step = FusedAdamStep(optim)
+        else:
+            self.optimizer_step = torch.compile(optim.step) if compile else optim.step
         self.warm_steps: collections.Counter = collections.Counter()  # batch layout -> its steps so far
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
@@ -142,6 +147,92 @@ def clip_grad_norm(parameters: Sequence[torch.Tensor], max_norm: float) -> None:
         return
     total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2.0)), 2.0)
     torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+
+
+class FusedAdamStep:
+    """``optim.step()`` of a fused ``torch.optim.Adam`` by the kernel calls torch's step makes
+    (``torch._foreach_add_`` of the steps, then ``torch._fused_adam_``, per group, on the same lists in the
+    same order), without the bookkeeping around them at every call (the hooks' and profiler's wrappers, the
+    lists rebuilt by ``_init_group``, the tensors grouped by device and dtype): bit for bit torch's step,
+    0.10 vs 0.16 ms for a 256-256 MLP on one CPU thread (``recipes/bench_overhead.py``), 3% of a compiled
+    update. Anything else goes to ``optim.step()``: another optimizer, a first step (no state yet), hooks, a
+    patched ``step``, ``amsgrad``, AdamW's decoupled decay, a tensor ``lr``, gradient scaling, mixed devices
+    or dtypes."""
+
+    def __init__(self, optim: torch.optim.Optimizer) -> None:
+        self.optim = optim
+
+    def __call__(self) -> None:
+        calls = self._kernel_calls()
+        if calls is None:
+            self.optim.step()
+            return
+        with torch.no_grad():
+            for tensors, group in calls:
+                torch._foreach_add_(tensors[-1], 1)
+                beta1, beta2 = group["betas"]
+                torch._fused_adam_(
+                    *tensors[:4],
+                    [],
+                    tensors[4],
+                    amsgrad=False,
+                    lr=group["lr"],
+                    beta1=float(beta1),
+                    beta2=float(beta2),
+                    weight_decay=group["weight_decay"],
+                    eps=group["eps"],
+                    maximize=group["maximize"],
+                    grad_scale=None,
+                    found_inf=None,
+                )
+
+    def _kernel_calls(self) -> list[tuple[tuple[list[torch.Tensor], ...], dict]] | None:
+        """Per group with gradients: (params, grads, first moments, second moments, steps) and the group;
+        None where torch's own step must run."""
+        optim = self.optim
+        if (
+            type(optim) is not torch.optim.Adam
+            or "step" in vars(optim)
+            or optim._optimizer_step_pre_hooks
+            or optim._optimizer_step_post_hooks
+            or optimizer_hooks._global_optimizer_pre_hooks
+            or optimizer_hooks._global_optimizer_post_hooks
+            or getattr(optim, "grad_scale", None) is not None
+            or getattr(optim, "found_inf", None) is not None
+        ):
+            return None
+        calls = []
+        for group in optim.param_groups:
+            if (
+                not group["fused"]
+                or group["amsgrad"]
+                or group["decoupled_weight_decay"]
+                or group["differentiable"]
+                or isinstance(group["lr"], torch.Tensor)
+            ):
+                return None
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            first = params[0]
+            states = [optim.state.get(p) for p in params]
+            if any(
+                not state
+                or type(p) not in (torch.Tensor, torch.nn.Parameter)
+                or p.device != first.device
+                or p.dtype != first.dtype
+                for p, state in zip(params, states)
+            ):
+                return None
+            tensors = (
+                params,
+                [p.grad for p in params],
+                [state["exp_avg"] for state in states],
+                [state["exp_avg_sq"] for state in states],
+                [state["step"] for state in states],
+            )
+            calls.append((tensors, group))
+        return calls
 
 
 def cache_lookup(trusted: bool) -> contextlib.AbstractContextManager:
