@@ -181,7 +181,7 @@ class FusedAdamStep:
                     beta2=float(beta2),
                     weight_decay=group["weight_decay"],
                     eps=group["eps"],
-                    maximize=group["maximize"],
+                    maximize=group.get("maximize", False),
                     grad_scale=None,
                     found_inf=None,
                 )
@@ -204,10 +204,10 @@ class FusedAdamStep:
         calls = []
         for group in optim.param_groups:
             if (
-                not group["fused"]
-                or group["amsgrad"]
-                or group["decoupled_weight_decay"]
-                or group["differentiable"]
+                not group.get("fused")
+                or group.get("amsgrad")
+                or group.get("decoupled_weight_decay")  # older torch: no such setting
+                or group.get("differentiable")
                 or isinstance(group["lr"], torch.Tensor)
             ):
                 return None
