@@ -689,6 +689,15 @@ def flat_observation(observation: collections.OrderedDict) -> np.ndarray:
     return np.concatenate([np.asarray(v, dtype=np.float64).reshape(-1) for v in observation.values()])
 
 
+class Environment(control.Environment):
+    """dm_control's Environment that refuses a bad action with a clear error at every step, also at a step
+    that resets (dm_control's first step, and the step after the last, reset and ignore the action)."""
+
+    def step(self, action):
+        check_action(action, self.task.num_actions)
+        return super().step(action)
+
+
 def load(
     max_steps: int = 30,
     start_angle_range_deg: float = 20.0,
@@ -735,4 +744,4 @@ def load(
     )
     # n_sub_steps=0: the task's before_step runs the whole motion (mj_step of 0 steps is a no-op).
     kwargs = {"n_sub_steps": 0, "legacy_step": False, **(environment_kwargs or {})}
-    return control.Environment(physics, task, **kwargs)
+    return Environment(physics, task, **kwargs)
