@@ -51,14 +51,7 @@ def main() -> None:
     parser.add_argument("--out", default="results/kernel_scale.json")
     args = parser.parse_args()
     failure = Failure.parse(args.failure)
-    source = GymSource(
-        env_id=args.env_id,
-        factory=args.env_factory,
-        imports=tuple(args.imports),
-        observation_key=args.observation_key,
-        info_keys=(failure.info_key,) if failure.info_key else (),
-        max_episode_steps=args.max_episode_steps,
-    )
+    source = GymSource.from_options(args, failure)
     facts = inspect_env(source, failure, args.state_scale)
     torch.manual_seed(args.seed)
     env = torchrl_env(source)

@@ -173,6 +173,18 @@ class GymSource:
     info_keys: tuple[str, ...] = ()
     max_episode_steps: int | None = None  # a time limit for an env registered without one
 
+    @classmethod
+    def from_options(cls, args, failure: Failure) -> GymSource:
+        """The source the options of :func:`add_env_options` name; the failure's info entry is read."""
+        return cls(
+            env_id=args.env_id,
+            factory=args.env_factory,
+            imports=tuple(args.imports),
+            observation_key=args.observation_key,
+            info_keys=(failure.info_key,) if failure.info_key else (),
+            max_episode_steps=args.max_episode_steps,
+        )
+
     @property
     def name(self) -> str:
         return self.env_id or self.factory or "?"
@@ -604,14 +616,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     add_env_options(parser)
     args = parse_options(parser, argv)
     failure = Failure.parse(args.failure)
-    source = GymSource(
-        env_id=args.env_id,
-        factory=args.env_factory,
-        imports=tuple(args.imports),
-        observation_key=args.observation_key,
-        info_keys=(failure.info_key,) if failure.info_key else (),
-        max_episode_steps=args.max_episode_steps,
-    )
+    source = GymSource.from_options(args, failure)
     if source.dm_control is not None and failure.kind == "terminated":
         parser.error(
             f"{source.name}: dm_control's suite tasks end at their time limit only, so --failure terminated "
