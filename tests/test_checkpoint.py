@@ -28,7 +28,7 @@ from dmm_rl.experiments.recipe import checkpoint_options
 from dmm_rl.runs import checkpoint
 from dmm_rl.runs.checkpoint import CheckpointError
 from dmm_rl.runs.config import ShieldConfig
-from dmm_rl.runs.training import Trainer
+from dmm_rl.runs.training import Trainer, TrainResult
 
 DMM = DMMConfig(sigma=0.3, lam=0.5, aggregate="max", state_scale=(2.4, 3.0, 0.21, 3.0))
 SHORT = DQNConfig(
@@ -83,6 +83,34 @@ def crash_at(monkeypatch, frames: int):
         yield
     finally:
         monkeypatch.undo()
+
+
+def assert_resumes_bit_for_bit(
+    train, base, tmp_path, monkeypatch, *, every: int, crash: int, **kwargs
+) -> tuple[TrainResult, TrainResult]:
+    """A run of ``base`` that crashes at ``crash`` frames and resumes from its last checkpoint (one every
+    ``every`` frames) ends as the uninterrupted run: the same results, parameters and saved state."""
+    ref = train(
+        dataclasses.replace(
+            base,
+            log_dir=str(tmp_path / "ref"),
+            checkpoint_every=10**9,
+            checkpoint_dir=str(tmp_path / "ref_ck"),
+        ),
+        **kwargs,
+    )
+    config = dataclasses.replace(
+        base, log_dir=str(tmp_path / "run"), checkpoint_every=every, checkpoint_dir=str(tmp_path / "ck")
+    )
+    with pytest.raises(Crash), crash_at(monkeypatch, crash):
+        train(config, **kwargs)
+    resumed = train(config, resume=tmp_path / "ck", **kwargs)
+    for name in ("losses", "train_episodes", "eval_history", "test_returns", "failures"):
+        assert getattr(resumed, name) == getattr(ref, name), name
+    for p, q in zip(ref.actor.parameters(), resumed.actor.parameters()):
+        assert torch.equal(p, q)
+    same(final_state(tmp_path / "ref_ck"), final_state(tmp_path / "ck"))
+    return ref, resumed
 
 
 def same(a, b, path="state") -> None:

@@ -9,7 +9,7 @@ import json
 import pytest
 import torch
 from tensordict import TensorDict
-from test_checkpoint import Crash, crash_at, final_state, same
+from test_checkpoint import assert_resumes_bit_for_bit
 
 from dmm_rl import cli
 from dmm_rl.agents import fear
@@ -98,25 +98,7 @@ def test_bad_fear_settings_are_refused():
 @pytest.mark.slow  # training runs
 def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch):
     base = dataclasses.replace(SHORT, name="dqn-fear")
-    ref = fear.train(
-        dataclasses.replace(
-            base,
-            log_dir=str(tmp_path / "ref"),
-            checkpoint_every=10**9,
-            checkpoint_dir=str(tmp_path / "ref_ck"),
-        )
-    )
-    config = dataclasses.replace(
-        base, log_dir=str(tmp_path / "run"), checkpoint_every=256, checkpoint_dir=str(tmp_path / "ck")
-    )
-    with pytest.raises(Crash), crash_at(monkeypatch, 512):
-        fear.train(config)
-    resumed = fear.train(config, resume=tmp_path / "ck")
-    for name in ("losses", "train_episodes", "eval_history", "test_returns", "failures"):
-        assert getattr(resumed, name) == getattr(ref, name), name
-    for p, q in zip(ref.actor.parameters(), resumed.actor.parameters()):
-        assert torch.equal(p, q)
-    same(final_state(tmp_path / "ref_ck"), final_state(tmp_path / "ck"))
+    assert_resumes_bit_for_bit(fear.train, base, tmp_path, monkeypatch, every=256, crash=512)
 
 
 @pytest.mark.slow  # training runs

@@ -8,7 +8,7 @@ import json
 
 import pytest
 import torch
-from test_checkpoint import Crash, crash_at, final_state, same
+from test_checkpoint import assert_resumes_bit_for_bit
 
 from dmm_rl import cli
 from dmm_rl.agents import ppo, ppo_lagrangian
@@ -119,27 +119,9 @@ def test_resume_equals_uninterrupted_run(tmp_path, monkeypatch, agent):
         base = ppo_lagrangian.PPOLagrangianConfig(
             **{f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
         )
-    ref = train(
-        dataclasses.replace(
-            base,
-            log_dir=str(tmp_path / "ref"),
-            checkpoint_every=10**9,
-            checkpoint_dir=str(tmp_path / "ref_ck"),
-        ),
-        **dmm,
-    )
-    config = dataclasses.replace(
-        base, log_dir=str(tmp_path / "run"), checkpoint_every=256, checkpoint_dir=str(tmp_path / "ck")
-    )
-    with pytest.raises(Crash), crash_at(monkeypatch, 512):  # two batches after the checkpoint at 256
-        train(config, **dmm)
-    resumed = train(config, resume=tmp_path / "ck", **dmm)
-    for name in ("losses", "train_episodes", "eval_history", "test_returns", "failures"):
-        assert getattr(resumed, name) == getattr(ref, name), name
+    # two batches after the checkpoint at 256
+    ref, resumed = assert_resumes_bit_for_bit(train, base, tmp_path, monkeypatch, every=256, crash=512, **dmm)
     assert resumed.frames == ref.frames == 768 and resumed.failures > 0
-    for p, q in zip(ref.actor.parameters(), resumed.actor.parameters()):
-        assert torch.equal(p, q)
-    same(final_state(tmp_path / "ref_ck"), final_state(tmp_path / "ck"))
 
 
 @pytest.mark.slow  # training runs, SB3's among them
