@@ -160,6 +160,15 @@ def test_merging_saved_comparisons(tmp_path):
     assert [r.agent for r in runs] == ["dqn", "dmm"] and title == "one" and protocol == PROTOCOL
     with pytest.raises(ValueError, match="found twice"):
         report.merge_results([one / "results.json", one / "results.json"])
+    # seed parts of one comparison: the merged title names every seed, not the first part's
+    report.write_outputs(
+        [result("dqn", 5, [(2000, 500.0)], 4)], two, "CartPole, 10 frames, seeds [5]", PROTOCOL
+    )
+    report.write_outputs(
+        [result("dqn", 0, [(2000, 500.0)], 5)], one, "CartPole, 10 frames, seeds [0]", PROTOCOL
+    )
+    _, title, _ = report.merge_results([one / "results.json", two / "results.json"])
+    assert title == "CartPole, 10 frames, seeds [0, 5]"
 
 
 def flaky_env():

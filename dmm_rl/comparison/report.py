@@ -14,6 +14,7 @@ import io
 import json
 import math
 import os
+import re
 import statistics
 import warnings
 from collections.abc import Sequence
@@ -217,7 +218,8 @@ def load_results(path: str | os.PathLike) -> tuple[list[TrainResult], str, Proto
 def merge_results(paths: Sequence[str | os.PathLike]) -> tuple[list[TrainResult], str, Protocol | None]:
     """The runs of several ``results.json`` files as one comparison (e.g. agents run as separate commands);
     a run (agent, seed) found twice is an error naming the runs and their files. The title and protocol are
-    the first file's."""
+    the first file's, the title's closing ``seeds [...]`` (as a comparison writes it) naming every merged
+    run's seed."""
     runs, first, where = [], None, {}
     for path in paths:
         found, title, protocol = load_results(path)
@@ -231,7 +233,9 @@ def merge_results(paths: Sequence[str | os.PathLike]) -> tuple[list[TrainResult]
             f"agent {a} seed {s} in {' and '.join(files)}" for (a, s), files in sorted(twice.items())
         )
         raise ValueError(f"runs found twice (each run may be judged once): {named}.")
-    return runs, *first
+    title, protocol = first
+    seeds = sorted({r.seed for r in runs})
+    return runs, re.sub(r", seeds \[[\d, ]*\]$", f", seeds {seeds}", title), protocol
 
 
 def read_results(
