@@ -76,6 +76,8 @@ AGENTS = dqn_agents(SOURCE, FAILURE, DMM, PPO)
 KSTEP = dataclasses.replace(DMM, steps_before=3, decay=0.7, shield=ShieldConfig())
 AGENTS["dmm-kstep-shield"] = dataclasses.replace(KSTEP, lam=0.0)
 AGENTS["dmm-kstep-shield-penalty"] = KSTEP
+# the same over 5 decisions, Intrinsic Fear's radius (dqn-fear): is the gap to it the radius?
+AGENTS["dmm-kstep5-shield-penalty"] = dataclasses.replace(KSTEP, steps_before=5)
 # the metric whitened by the observations' running std (RunningStateScale), sigma in those units
 AGENTS["dmm-kstep-shield-penalty-white"] = dataclasses.replace(KSTEP, sigma=0.3, running_scale=True)
 # failures against visits (RateShield), on the 3 decisions that led into a crash
