@@ -23,11 +23,14 @@ from torch import nn
 from dmm_rl import atomic, validation
 from dmm_rl.kernels import AGGREGATES, KERNELS, PENALTY_MODES, PenaltyBackend
 from dmm_rl.kernels.backend import Points
+from dmm_rl.metrics import MLPKeys, metric_from_config
 from dmm_rl.shared import SharedAcrossProcesses, same_storage
 
 FORMAT = "dmm_rl.FailureMemory"
 MIN_WEIGHT = 1e-6  # a weakened point's weight never reaches 0 (weights are in (0, 1])
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a memory with a learned metric (its config and weights); 1: without, as before
+READS_VERSIONS = (1, 2)
+KEY_CHUNK = 65_536  # the states keyed at once when every point is keyed again
 __all__ = ["AGGREGATES", "FORMAT_VERSION", "KERNELS", "PENALTY_MODES", "FailureMemory"]
 
 
@@ -42,6 +45,11 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
     ``donut_ratio``-dependent radius around it; dense path only, no weights). A point's weight ``w_i`` in
     ``(0, 1]`` scales its kernel (the discounted steps before a failure).
 
+    With a ``metric`` (:class:`~dmm_rl.metrics.MLPKeys`) the distance is measured between learned keys
+    ``phi(s)`` of the states instead of the scaled states: the memory keeps the raw points and a key of each
+    (:meth:`update_metric` keys them all again when the metric is trained), and everything that reads it
+    (the penalty, the shield, the cached partials) reads the keys.
+
     Args:
         state_dim, action_dim: sizes of a state vector and of an action encoding.
         sigma: the kernel's width (> 0), in scaled-state units.
@@ -52,6 +60,9 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         penalty_mode: ``"auto"`` (the backend picks), ``"dense"`` or ``"indexed"``; a compute choice, not
             part of :meth:`config`.
         kernel: ``"gaussian"`` or ``"donut"``; donut_ratio: the donut's outer/inner width (> 1).
+        metric: None (the states themselves, scaled by ``state_scale``) or a learned map of the states to
+            keys, which the memory then holds (in its ``state_dict``, its files, its shared memory; moved to
+            the memory's dtype); ``state_scale`` must be None then (the metric is the geometry).
 
     Examples:
         >>> import torch
@@ -76,6 +87,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         penalty_mode: str = "auto",
         kernel: str = "gaussian",
         donut_ratio: float = 2.0,
+        metric: MLPKeys | None = None,
     ) -> None:
         super().__init__()
         owner = "FailureMemory"
@@ -94,6 +106,9 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         self.register_buffer("states", torch.zeros(capacity, state_dim, dtype=dtype))
         self.register_buffer("actions", torch.zeros(capacity, action_dim, dtype=dtype))
         self.register_buffer("weights", torch.ones(capacity, dtype=dtype))
+        self.metric = _checked_metric(metric, state_dim, state_scale, dtype)
+        if self.metric is not None:  # the key of each stored state (slot for slot with ``states``)
+            self.register_buffer("keys", torch.zeros(capacity, self.metric.key_dim, dtype=dtype))
         # Points ever added; the ring's next slot is total_added % capacity.
         self.register_buffer("total_added", torch.zeros((), dtype=torch.long))
         # Derived, not saved, but shared with the points: whether some weight is < 1, and a version that
@@ -135,7 +150,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         (:class:`~dmm_rl.kernels.backend.Points`: the buffers themselves, not copies, and the kernel's
         numbers now)."""
         return Points(
-            states=self.states,
+            states=self.states if self.metric is None else self.keys,
             actions=self.actions,
             weights=self.weights,
             total_added=int(self.total_added),
@@ -143,7 +158,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             version=self.version,
             weighted=self.weighted,
             sigma=float(self.sigma),
-            state_scale=self.state_scale,
+            state_scale=self.state_scale,  # empty with a metric (the keys are the geometry)
             aggregate=self.aggregate,
             kernel=self.kernel,
             donut_ratio=self.donut_ratio,
@@ -191,6 +206,8 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         with self._writing():  # one writer at a time; readers see the points before the new total
             start = (int(self.total_added) + skipped) % self.capacity  # where they would have landed
             slots = (torch.arange(states.shape[0], device=self.states.device) + start) % self.capacity
+            if self.metric is not None:  # keyed under the lock: by the metric the points are stored under
+                self.keys[slots] = self._keys_of(states, "add")
             self.states[slots] = states
             self.actions[slots] = actions
             self.weights[slots] = weights
@@ -212,8 +229,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         if size == 0 or len(states) == 0 or factor == 1:
             return 0
         with self._writing():
-            scale = self.state_scale if self.state_scale.numel() else torch.ones_like(self.states[0])
-            d2 = torch.cdist(states / scale, self.states[:size] / scale).square()
+            d2 = torch.cdist(self._vectors(states, "weaken"), self._stored_vectors(size)).square()
             d2 = d2 + torch.cdist(actions, self.actions[:size]).square()
             contribution = self.weights[:size] * torch.exp(-d2 / (2 * self.sigma**2))
             hit = (contribution > above).any(0)
@@ -231,6 +247,35 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             self.weights.fill_(1)
             self._weighted.fill_(False)
             self.invalidate_index()
+
+    def update_metric(self, encoder: torch.nn.Module) -> int:
+        """Copies a trained encoder's weights into the memory's metric (:meth:`MLPKeys.load_encoder`: same
+        shapes, finite) and keys every stored point again, in one write (the index and every cached partial
+        built on the old keys are dropped, in every process sharing the memory). Costs one forward pass of
+        the metric over the points held (at most ``capacity``). Returns how many points it keyed."""
+        if self.metric is None:
+            raise ValueError(
+                "FailureMemory.update_metric: this memory has no metric (made with metric=None)."
+            )
+        with self._writing():
+            self.metric.load_encoder(encoder)
+            return self._rekey()
+
+    def rekey(self) -> int:
+        """Keys every stored point again with the metric as it is now: after writing the metric's weights by
+        hand (:meth:`update_metric` does both). Returns how many points it keyed."""
+        if self.metric is None:
+            raise ValueError("FailureMemory.rekey: this memory has no metric (made with metric=None).")
+        with self._writing():
+            return self._rekey()
+
+    def _rekey(self) -> int:
+        size = len(self)
+        for start in range(0, size, KEY_CHUNK):
+            stop = min(size, start + KEY_CHUNK)
+            self.keys[start:stop] = self._keys_of(self.states[start:stop], "rekey")
+        self.invalidate_index()
+        return size
 
     def invalidate_index(self) -> None:
         """Drops every backend's derived index and cached stamps, in this process and in those sharing the
@@ -250,14 +295,18 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         if actions.ndim == 3:
             return self.backend.penalty(self.points(), *self.queries(states, actions, "penalty"))
         states, actions = self._check_pairs(states, actions, "penalty")
+        states = states if self.metric is None else self._keys_of(states, "penalty")
         return self.backend.penalty(self.points(), states, actions[:, None, :])[:, 0]
 
     def queries(
         self, states: torch.Tensor, actions: torch.Tensor | None, where: str = "queries"
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``[B, state_dim]`` states and ``[B, K, action_dim]`` actions (or None) as finite real tensors in
-        the memory's device and dtype, or a ``ValueError`` naming ``where`` and what is wrong."""
+        """``[B, state_dim]`` states and ``[B, K, action_dim]`` actions (or None) as the kernel's queries:
+        finite real tensors in the memory's device and dtype, the states as their keys where the memory has
+        a metric, or a ``ValueError`` naming ``where`` and what is wrong."""
         states = self._check_rows(states, "states", self.state_dim, where)
+        if self.metric is not None:
+            states = self._keys_of(states, where)
         if actions is None:
             return states, None
         actions = torch.as_tensor(actions)
@@ -283,6 +332,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             "kernel": self.kernel,
             "donut_ratio": self.donut_ratio,
             "dtype": str(self.dtype).removeprefix("torch."),
+            "metric": None if self.metric is None else self.metric.config(),
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -290,22 +340,28 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         config, its points oldest first and how many were ever added."""
         size = len(self)
         order = (torch.arange(size) + (int(self.total_added) - size)) % self.capacity  # oldest first
+        config = self.config()
+        if self.metric is None:  # the file of a memory without a metric stays version 1, byte for byte
+            config.pop("metric")
         payload = {
             "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "config": self.config(),
+            "format_version": FORMAT_VERSION if self.metric is not None else 1,
+            "config": config,
             "total_added": int(self.total_added),
             "states": self.states[order].cpu().clone(),
             "actions": self.actions[order].cpu().clone(),
             "weights": self.weights[order].cpu().clone(),
         }
+        if self.metric is not None:  # the trained weights (the keys are made again from them on load)
+            payload["metric_weights"] = self.metric.weights.cpu().clone()
         atomic.torch_save(payload, Path(path))
 
     @classmethod
     def load(cls, path: str | os.PathLike, **overrides) -> FailureMemory:
         """Reads a memory written by :meth:`save`; ``overrides`` replace saved constructor arguments other
-        than the dims (e.g. ``capacity``, ``sigma``). With the saved capacity the ring is restored as it was
-        (``total_added`` and the slots); with another one, the points are added oldest first to a new ring."""
+        than the dims (e.g. ``capacity``, ``sigma``, or ``metric``: the points keyed in another space). With
+        the saved capacity the ring is restored as it was (``total_added`` and the slots); with another one,
+        the points are added oldest first to a new ring. A saved metric comes back with its weights."""
         path = Path(path)
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -318,10 +374,10 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             ) from err
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             raise ValueError(f"{path}: not a FailureMemory file.")
-        if payload.get("format_version") != FORMAT_VERSION:
+        if payload.get("format_version") not in READS_VERSIONS:
             raise ValueError(
                 f"{path}: FailureMemory format version {payload.get('format_version')!r}, "
-                f"this dmm_rl reads version {FORMAT_VERSION}."
+                f"this dmm_rl reads versions {READS_VERSIONS}."
             )
         config = dict(payload["config"])
         for dim in ("state_dim", "action_dim"):
@@ -333,6 +389,8 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         config.update(overrides)
         if isinstance(config["dtype"], str):
             config["dtype"] = getattr(torch, config["dtype"])
+        if "metric" not in overrides:  # the saved metric with its trained weights (None: a file without)
+            config["metric"] = _saved_metric(path, payload["config"].get("metric"), payload)
         memory = cls(**config)
         states, actions = payload["states"], payload["actions"]
         if states.shape != (len(states), memory.state_dim) or actions.shape != (
@@ -358,13 +416,21 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
     ) -> None:
         # The shapes of the buffers carry the dims and capacity: say which one differs, not a size dump.
-        for name, want in (("states", self.states.shape), ("actions", self.actions.shape)):
+        shapes = [("states", self.states.shape), ("actions", self.actions.shape)]
+        if self.metric is not None:
+            shapes.append(("keys", self.keys.shape))
+        for name, want in shapes:
             got = state_dict.get(prefix + name)
             if got is not None and got.shape != want:
                 raise ValueError(
                     f"FailureMemory.load_state_dict: '{prefix}{name}' has shape {tuple(got.shape)}, this "
                     f"memory holds {tuple(want)} (capacity, dim)."
                 )
+        if self.metric is not None and prefix + "keys" not in state_dict and prefix + "states" in state_dict:
+            raise ValueError(
+                f"FailureMemory.load_state_dict: this memory has a metric, the state_dict holds no "
+                f"'{prefix}keys' (a memory's without one)."
+            )
         mine = {prefix + k: v for k, v in self.named_buffers(recurse=False, remove_duplicate=False)}
         if not mine.keys() & state_dict.keys():  # a partial load of a module around the memory: not its
             return super()._load_from_state_dict(  # points (strict loads report them missing)
@@ -381,6 +447,33 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             )
             self._weighted.fill_(bool((self.weights[: len(self)] < 1).any()))
             self.invalidate_index()
+
+    # -- the geometry: what the kernel measures distance between -----------------------------------------
+    def _keys_of(self, states: torch.Tensor, where: str) -> torch.Tensor:
+        """The metric's keys of ``[B, state_dim]`` checked states: ``[B, key_dim]``, finite, or a clear
+        error (a metric whose output dims changed, NaN keys)."""
+        with torch.no_grad():
+            keys = self.metric(states)
+        want = (states.shape[0], self.keys.shape[1])
+        if keys.shape != want:
+            raise ValueError(
+                f"FailureMemory.{where}: the metric gave keys of shape {tuple(keys.shape)}, the memory holds "
+                f"keys of {want[1]} (a metric's output dims never change under a memory)."
+            )
+        if not torch.isfinite(keys).all():
+            raise ValueError(f"FailureMemory.{where}: the metric gave NaN or inf keys.")
+        return keys.to(self.dtype)
+
+    def _vectors(self, states: torch.Tensor, where: str) -> torch.Tensor:
+        """Checked states as the kernel measures them: their keys, or the scaled states."""
+        if self.metric is not None:
+            return self._keys_of(states, where)
+        return states / self.state_scale if self.state_scale.numel() else states
+
+    def _stored_vectors(self, size: int) -> torch.Tensor:
+        if self.metric is not None:
+            return self.keys[:size]
+        return self._vectors(self.states[:size], "stored")
 
     # -- checks -----------------------------------------------------------------------------------------
     def _check_pairs(
@@ -419,6 +512,43 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         if self.kernel == "donut" and bool((weights < 1).any()):
             raise ValueError("FailureMemory.add: the donut kernel takes no weights (all must be 1).")
         return weights
+
+
+def _checked_metric(metric, state_dim: int, state_scale, dtype: torch.dtype) -> MLPKeys | None:
+    """The metric, moved to the memory's dtype, if it fits the memory."""
+    if metric is None:
+        return None
+    if not isinstance(metric, MLPKeys):
+        raise TypeError(f"FailureMemory: metric must be an MLPKeys or None, got {type(metric).__name__}.")
+    if metric.state_dim != state_dim:
+        raise ValueError(f"FailureMemory: the metric reads states of {metric.state_dim}, not {state_dim}.")
+    if state_scale is not None:
+        raise ValueError(
+            "FailureMemory: a memory with a metric takes no state_scale (the metric is the geometry: give "
+            "state_scale=None)."
+        )
+    return metric.to(dtype)
+
+
+def _saved_metric(path: Path, config: dict | None, payload: dict) -> MLPKeys | None:
+    """The metric of a saved memory with its saved weights (None for a file without one)."""
+    if config is None:
+        return None
+    try:
+        metric = metric_from_config(config)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: its metric cannot be made ({err}).") from err
+    weights = payload.get("metric_weights")
+    if not isinstance(weights, torch.Tensor) or weights.shape != metric.weights.shape:
+        got = tuple(weights.shape) if isinstance(weights, torch.Tensor) else type(weights).__name__
+        raise ValueError(
+            f"{path}: its metric's weights {got} do not fit its metric {tuple(metric.weights.shape)}."
+        )
+    if not torch.isfinite(weights).all():
+        raise ValueError(f"{path}: its metric's weights contain NaN or inf.")
+    metric = metric.to(weights.dtype)  # the saved bits, in the dtype they were saved in
+    metric.weights.copy_(weights)
+    return metric
 
 
 def _as_scale(scale, state_dim: int, dtype: torch.dtype) -> torch.Tensor:
