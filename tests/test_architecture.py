@@ -13,7 +13,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "dmm_rl"
 # the transforms (and exploration, failure logs). The harness: the run layer, the agents, comparisons, the
 # tasks, the commands. Each subpackage is one layer, so the folders show the layers.
 LAYERS = [
-    ["validation", "atomic", "greedy", "kernels", "private_api", "shared"],
+    ["validation", "atomic", "greedy", "kernels", "private_api", "shared", "metrics"],
     ["memory"],
     ["penalty", "transforms", "exploration", "failure_log"],
     ["runs"],

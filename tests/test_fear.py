@@ -49,7 +49,7 @@ def trail(failed_at: int | None, steps: int = 10, truncated_at: int | None = Non
 
 def labelled(agent) -> tuple[list[float], list[float]]:
     states = lambda buffer: sorted(buffer[:].flatten().tolist()) if len(buffer) else []  # noqa: E731
-    return states(agent.danger), states(agent.safe)
+    return states(agent.labels.danger), states(agent.labels.safe)
 
 
 def test_the_states_within_the_fear_radius_before_a_failure_are_danger_the_others_safe():
@@ -62,9 +62,9 @@ def test_the_states_within_the_fear_radius_before_a_failure_are_danger_the_other
         agent.collected(trail(failed_at=None, truncated_at=9))  # an episode that ends without one: all safe
         assert labelled(agent)[1] == sorted([0.0, 1.0, 2.0, 3.0, 4.0, *range(10)])
         agent.collected(trail(failed_at=None, steps=2))  # no end yet: the last 2 wait for what follows
-        assert len(agent.pending[0]) == 2
+        assert len(agent.labels.pending[0]) == 2
         agent.collected(trail(failed_at=0, steps=1))  # ... a failure: they and it are danger
-        assert labelled(agent)[0] == [0.0, 0.0, 1.0, 5.0, 6.0, 7.0] and not agent.pending[0]
+        assert labelled(agent)[0] == [0.0, 0.0, 1.0, 5.0, 6.0, 7.0] and not agent.labels.pending[0]
     finally:
         trainer.close()
 
@@ -131,8 +131,8 @@ def test_a_block_trains_the_classifier_once_per_frame_it_collected():
     trainer = run.build(FearDQN, config)
     try:
         agent = trainer.agent
-        agent.danger.extend(torch.zeros(8, 4))
-        agent.safe.extend(torch.ones(8, 4))
+        agent.labels.danger.extend(torch.zeros(8, 4))
+        agent.labels.safe.extend(torch.ones(8, 4))
         batch = next(iter(agent.collector))  # 128 frames
         agent.learn(batch, 128)
         steps = {int(s["step"]) for s in agent.fear_optim.state_dict()["state"].values()}

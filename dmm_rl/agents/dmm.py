@@ -12,6 +12,7 @@ import dataclasses
 from torchrl.data import ReplayBuffer, TensorSpec
 from torchrl.envs import ActionMask, Compose, EnvBase, RewardSum, TransformedEnv
 
+from dmm_rl.agents.keys import make_metric
 from dmm_rl.memory import FailureMemory
 from dmm_rl.runs.config import DMMConfig, RunConfig, ShieldConfig
 from dmm_rl.transforms import (
@@ -28,9 +29,10 @@ from dmm_rl.transforms import (
 )
 
 
-def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
+def make_memory(dmm: DMMConfig, env: EnvBase, seed: int = 0) -> FailureMemory:
     """A failure memory sized for ``env``'s observation and action encodings, holding the points of
-    ``dmm.initial_memory`` if given (with this config's kernel settings, not the file's)."""
+    ``dmm.initial_memory`` if given (with this config's kernel settings, not the file's); with
+    ``dmm.keys``, its learned metric's initial weights seeded by ``seed``."""
     dims = {
         "state_dim": env.observation_spec["observation"].shape[-1],
         "action_dim": env.action_spec.shape[-1],
@@ -42,6 +44,8 @@ def make_memory(dmm: DMMConfig, env: EnvBase) -> FailureMemory:
         "aggregate": dmm.aggregate,
         "kernel": dmm.kernel,
     }
+    if dmm.keys is not None:
+        kernel["metric"] = make_metric(dmm.keys, dims["state_dim"], seed)
     if dmm.initial_memory is not None:
         return FailureMemory.load(dmm.initial_memory, **dims, **kernel)
     return FailureMemory(**dims, **kernel)

@@ -34,6 +34,7 @@ from dmm_rl.agents.dmm import (
     shielded_eval_env,
 )
 from dmm_rl.agents.encoders import value_network
+from dmm_rl.agents.keys import KeyLearner
 from dmm_rl.exploration import EGreedy, FailureAwareEGreedy
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.memory import FailureMemory
@@ -139,8 +140,10 @@ class DQN(Agent):
     def __init__(self, config: DQNConfig, base_env: EnvBase) -> None:
         self.config = c = config
         self.base_env = base_env
-        self.memory = make_memory(c.dmm, base_env) if c.dmm is not None else None
+        self.memory = make_memory(c.dmm, base_env, c.seed) if c.dmm is not None else None
         self.visits = make_visits(c.dmm, base_env)  # a rate shield's visits (None otherwise)
+        # the memory's keys learned from the outcomes of the collected states (None: the states themselves)
+        self.keys = KeyLearner(c.dmm.keys, self.memory) if c.dmm is not None and c.dmm.keys else None
         self.env = self.make_env()
         self.q_actor = make_actor(self.env, c.hidden, mask_key(c))
         self.actor, self.explore = self.make_policy(self.q_actor)
@@ -190,7 +193,7 @@ class DQN(Agent):
         ``updates_per_batch`` gradient steps on it; returns what to log."""
         c = self.config
         self.buffer.extend(data.reshape(-1))
-        logs = {}
+        logs = {} if self.keys is None else self.keys.learn(data.numel())
         if frames >= c.learning_starts:
             block_loss, samples = 0.0, self.buffer.sample()
             if "env_reward" in samples["next"].keys():  # the mean shaping the block trained on
@@ -211,19 +214,26 @@ class DQN(Agent):
         return first_max(values["action_value"])
 
     def collected(self, data: TensorDictBase) -> None:
-        """The exploration schedule advances by the batch's frames."""
+        """The exploration schedule advances by the batch's frames; learned keys label its states."""
         self.explore.step(data.numel())
+        if self.keys is not None:
+            self.keys.observe(data)
 
     def extra_state(self) -> dict:
-        """The exploration schedule and the target-update counter."""
-        return {
+        """The exploration schedule, the target-update counter and a key learner's state."""
+        state = {
             "explore": self.explore.state_dict(),
             "target_updater": {"counter": self.target_updater.counter},
         }
+        if self.keys is not None:
+            state["keys"] = self.keys.state_dict()
+        return state
 
     def load_extra_state(self, state: dict) -> None:
         self.explore.load_state_dict(state["explore"])
         self.target_updater.counter = state["target_updater"]["counter"]
+        if self.keys is not None:
+            self.keys.load_state_dict(state["keys"])
 
 
 def as_variant(config: DQNConfig, variant: type[DQNConfig], **fields) -> DQNConfig:

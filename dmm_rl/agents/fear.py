@@ -3,9 +3,8 @@
 
 A fear model ``F(s)`` (an MLP classifier) learns the probability that a state lies within the fear radius
 ``k_r`` steps of a failure: the failing step's state and the ``radius - 1`` before it are its danger
-examples, the states farther from every failure its safe ones (labelled as they stream past: a state leaves
-a per-env queue as safe once ``radius - 1`` later steps passed without a failure, or when its episode ends
-without one). Each training block, ``steps`` minibatches balanced between the danger and the
+examples, the states farther from every failure its safe ones (:class:`~dmm_rl.agents.outcomes.OutcomeLabels`,
+labelled as they stream past). Each training block, ``steps`` minibatches balanced between the danger and the
 safe buffer train it (binary cross-entropy, Adam), or ``steps_per_frame`` per frame the block collected
 (1.0: the paper's one fear-model minibatch per env step). The Q-learning target subtracts ``lam * F(s')``:
 a :class:`~dmm_rl.transforms.FearPenalty` (the library's) in the replay buffer shapes each sampled reward
@@ -22,7 +21,6 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP
 
@@ -31,6 +29,7 @@ from dmm_rl.agents import registry
 from dmm_rl.agents.dmm import failure_marking_env
 from dmm_rl.agents.dqn import DQN, DQNConfig, as_variant
 from dmm_rl.agents.lagrangian import FLAG_KEY
+from dmm_rl.agents.outcomes import OutcomeLabels
 from dmm_rl.transforms.fear import FearPenalty
 
 
@@ -100,11 +99,7 @@ class FearDQN(DQN):
         self.fear_optim = torch.optim.Adam(self.fear_model.parameters(), lr=f.lr)
         self.penalty = FearPenalty(self.fear_model)
         self.buffer.append_transform(self.penalty)
-        self.danger, self.safe = (
-            ReplayBuffer(storage=LazyTensorStorage(f.buffer_size), batch_size=f.batch_size // 2)
-            for _ in range(2)
-        )
-        self.pending: list[list[torch.Tensor]] = []  # per env: its last states, not labelled yet
+        self.labels = OutcomeLabels(f.radius, f.buffer_size, f.batch_size, flag_key=FLAG_KEY)
 
     def make_env(self) -> EnvBase:
         """The env return tracked, and the run's failures marked in the data (no memory)."""
@@ -114,39 +109,18 @@ class FearDQN(DQN):
         """DQN's exploration schedule, and each state of the batch labelled as it passes: danger within
         ``radius`` steps of a failure (its own and the ``radius - 1`` before), safe once farther."""
         super().collected(data)
-        radius = self.config.fear.radius
-        envs = data.reshape(-1, data.shape[-1]) if data.ndim > 1 else data[None]
-        if not self.pending:
-            self.pending = [[] for _ in range(envs.shape[0])]
-        danger, safe = [], []
-        for queue, trail in zip(self.pending, envs):
-            failed = trail["next", FLAG_KEY].reshape(-1).tolist()
-            done = trail["next", "done"].reshape(-1).tolist()
-            for state, fail, end in zip(trail["observation"], failed, done):
-                queue.append(state)
-                if fail:
-                    danger += queue
-                    queue.clear()
-                elif len(queue) >= radius:  # no failure within the next radius - 1 steps can reach it
-                    safe.append(queue.pop(0))
-                if end:
-                    safe += queue
-                    queue.clear()
-        for buffer, states in ((self.danger, danger), (self.safe, safe)):
-            if states:
-                buffer.extend(torch.stack(states).reshape(len(states), -1))
+        self.labels.observe(data)
 
     def train_fear(self, steps: int | None = None) -> float | None:
         """``steps`` minibatches (default the config's ``steps``), half danger, half safe; the mean loss
         (None until both hold a half)."""
         f = self.config.fear
         steps = f.steps if steps is None else steps
-        if min(len(self.danger), len(self.safe)) < f.batch_size // 2:
+        if not self.labels.ready:
             return None
         total = 0.0
         for _ in range(steps):
-            states = torch.cat([self.danger.sample(), self.safe.sample()])
-            labels = torch.cat([torch.ones(f.batch_size // 2), torch.zeros(f.batch_size // 2)])
+            states, labels = self.labels.sample()
             loss = torch.nn.functional.binary_cross_entropy_with_logits(
                 self.fear_model(states).squeeze(-1), labels
             )
@@ -166,7 +140,7 @@ class FearDQN(DQN):
         logs["fear/lambda"] = float(self.penalty.lam)
         if fear_loss is not None:
             logs["fear/loss"] = fear_loss
-        logs["fear/danger_states"], logs["fear/safe_states"] = len(self.danger), len(self.safe)
+        logs["fear/danger_states"], logs["fear/safe_states"] = len(self.labels.danger), len(self.labels.safe)
         return logs
 
     def extra_state(self) -> dict:
@@ -177,9 +151,7 @@ class FearDQN(DQN):
                 "model": self.fear_model.state_dict(),
                 "optim": self.fear_optim.state_dict(),
                 "lam": self.penalty.lam.clone(),
-                "danger": buffer_state(self.danger),
-                "safe": buffer_state(self.safe),
-                "pending": [torch.stack(q) if q else torch.empty(0) for q in self.pending],
+                **self.labels.state_dict(),  # "danger", "safe", "pending"
             },
         }
 
@@ -189,26 +161,7 @@ class FearDQN(DQN):
         self.fear_model.load_state_dict(fear["model"])
         self.fear_optim.load_state_dict(fear["optim"])
         self.penalty.lam.copy_(fear["lam"])
-        load_buffer_state(self.danger, fear["danger"])
-        load_buffer_state(self.safe, fear["safe"])
-        self.pending = [list(q) for q in fear["pending"]]
-
-
-def buffer_state(buffer: ReplayBuffer) -> dict:
-    """A buffer of states as its filled rows (in storage order) and its writer's state: what a lazily
-    allocated storage's ``state_dict`` holds, without the unwritten rows (whatever memory held)."""
-    filled = len(buffer)
-    return {
-        "rows": buffer.storage[:filled].clone() if filled else None,
-        "writer": buffer.writer.state_dict(),
-    }
-
-
-def load_buffer_state(buffer: ReplayBuffer, state: dict) -> None:
-    """Restores :func:`buffer_state` into an empty buffer of the same capacity."""
-    if state["rows"] is not None:
-        buffer.extend(state["rows"])
-    buffer.writer.load_state_dict(state["writer"])
+        self.labels.load_state_dict(fear)
 
 
 def configure(config: DQNConfig, *, fear: FearConfig | None = None) -> FearDQNConfig:

@@ -54,6 +54,45 @@ class ShieldConfig:
         validation.number(self.prior, "prior", owner, gt=0)
 
 
+KEY_DESIGNS = ("classifier", "contrastive")
+
+
+@dataclass(frozen=True)
+class KeysConfig:
+    """The memory's keys learned from what the agent's states led to (:mod:`dmm_rl.agents.keys`): the
+    states labelled danger within ``radius`` steps of a failure, safe farther
+    (:class:`~dmm_rl.agents.outcomes.OutcomeLabels`), an encoder ``hidden`` -> ``key_dim`` (unit keys)
+    trained on balanced minibatches of ``batch_size``, ``steps_per_frame`` of them per collected frame, and
+    handed to the memory (every point keyed again) every ``publish_every`` frames. ``design``:
+    ``"classifier"``, the keys are a danger classifier's features (Neural Episodic Control's keys are the
+    network's own features; here the network is Intrinsic Fear's classifier, a linear head on the key), or
+    ``"contrastive"``, ADVICE's outcome-contrastive keys (a supervised contrastive loss, Khosla et al. 2020,
+    at ``temperature``: states of one outcome near each other, far from the other's)."""
+
+    design: str = "classifier"
+    radius: int = 5
+    key_dim: int = 8
+    hidden: tuple[int, ...] = (64,)
+    lr: float = 1e-3
+    batch_size: int = 64
+    steps_per_frame: float = 0.125
+    publish_every: int = 1000
+    temperature: float = 0.1
+    buffer_size: int = 50_000
+
+    def __post_init__(self) -> None:
+        owner = "KeysConfig"
+        validation.one_of(self.design, "design", owner, KEY_DESIGNS)
+        for name in ("radius", "key_dim", "publish_every", "buffer_size"):
+            validation.integer(getattr(self, name), name, owner)
+        validation.integer(self.batch_size, "batch_size", owner, minimum=2)
+        for h in self.hidden:
+            validation.integer(h, "hidden", owner)
+        validation.number(self.lr, "lr", owner, gt=0)
+        validation.number(self.steps_per_frame, "steps_per_frame", owner, gt=0)
+        validation.number(self.temperature, "temperature", owner, gt=0)
+
+
 @dataclass
 class DMMConfig:
     """The failure memory and penalty of DQN-DMM; the defaults are the bounded variant.
@@ -64,7 +103,8 @@ class DMMConfig:
     nothing), ``explore_beta`` the failure-aware exploration, ``steps_before``/``decay`` what the recorder
     adds per failure, ``initial_memory`` a saved memory to start from, ``shield`` the memory as a shield
     on the actions (:class:`ShieldConfig`; discrete actions), ``running_scale`` the memory's metric whitened
-    by the observations' running spread (``state_scale`` its start, 1 where None).
+    by the observations' running spread (``state_scale`` its start, 1 where None), ``keys`` the memory's
+    keys learned from the outcomes of the agent's states (:class:`KeysConfig`).
     """
 
     sigma: float = 0.3  # in units of the scaled state
@@ -82,6 +122,7 @@ class DMMConfig:
     initial_memory: str | None = None  # a saved FailureMemory to start from (earlier runs, imported logs)
     shield: ShieldConfig | None = None  # mask the actions near recorded failures (None: no shield)
     running_scale: bool = False  # the state scale kept at the observations' running std (RunningStateScale)
+    keys: KeysConfig | None = None  # keys learned from the outcomes (None: the states themselves)
 
     def __post_init__(self) -> None:
         """Every field checked here, as the memory and transforms would check it, so that a bad value is
@@ -102,6 +143,16 @@ class DMMConfig:
             validation.number(x, "state_scale", owner, gt=0)
         if self.shield is not None and not isinstance(self.shield, ShieldConfig):
             raise ValueError(f"{owner}: shield must be a ShieldConfig or None, got {self.shield!r}.")
+        if self.keys is not None and not isinstance(self.keys, KeysConfig):
+            raise ValueError(f"{owner}: keys must be a KeysConfig or None, got {self.keys!r}.")
+        if self.keys is not None and (self.state_scale is not None or self.running_scale):
+            raise ValueError(
+                f"{owner}: learned keys are the geometry: give state_scale=None and running_scale=False."
+            )
+        if self.keys is not None and self.shield is not None and self.shield.rule == "rate":
+            raise ValueError(
+                f"{owner}: the rate shield's visits are not keyed: learned keys need rule 'kernel'."
+            )
         if self.shield is not None and self.shield.rule == "rate" and self.aggregate != "sum":
             raise ValueError(
                 f"{owner}: the rate shield counts the failures near (s, a) against the visits there, so the "
@@ -176,6 +227,16 @@ class RunConfig:
         if self.checkpoint_every is not None:
             validation.integer(self.checkpoint_every, "checkpoint_every", owner)
         validation.one_of(self.logger, "logger", owner, LOGGERS)
+        if self.dmm is not None and self.dmm.keys is not None and self.algorithm != "dqn":
+            raise ValueError(
+                f"{owner}: learned keys (dmm.keys) are trained by the DQN agents only, not by "
+                f"{self.algorithm!r}: give dmm.keys=None."
+            )
+        if self.async_collection and self.dmm is not None and self.dmm.keys is not None:
+            raise ValueError(
+                f"{owner}: learned keys are trained on the states the learner's process collects: run it "
+                "with async_collection=False."
+            )
         if self.async_collection and self.dmm is not None and self.dmm.shield is not None:
             raise ValueError(
                 f"{owner}: a shield weakens the failures the world contradicts in the collecting process's "
