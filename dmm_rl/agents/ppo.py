@@ -1,7 +1,9 @@
 """PPO and PPO-DMM from TorchRL parts, read top to bottom: the config, the pieces, one training step.
 
 TorchRL's PPO loop with SB3 rl-zoo's CartPole-v1 settings as defaults (:class:`PPOConfig`): ``num_envs``
-copies of the task's env in a ``SerialEnv`` (SB3's ``DummyVecEnv``), a ``Collector`` gathering
+copies of the task's env stepped together (SB3's ``DummyVecEnv``: one batched env where the task's factory
+gives one, gymnasium's vector env for a gymnasium id, else a ``SerialEnv``; :mod:`dmm_rl.runs.vector`), a
+``Collector`` gathering
 ``frames_per_batch`` frames (``num_envs`` x ``n_steps``) with the ``ProbabilisticActor``, ``GAE`` computing
 the advantages once per batch (as SB3 does), then ``epochs`` passes over the batch in minibatches drawn
 without replacement from a ``TensorDictReplayBuffer``, each a ``ClipPPOLoss`` step. The networks are SB3's
@@ -32,7 +34,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
-from torchrl.envs import EnvBase, SerialEnv
+from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -46,6 +48,7 @@ from dmm_rl.greedy import FirstMaxMaskedOneHotCategorical, FirstMaxOneHotCategor
 from dmm_rl.runs.config import DMMConfig, RunConfig, option
 from dmm_rl.runs.run import Agent, EnvFactory
 from dmm_rl.runs.update import GradientStep
+from dmm_rl.runs.vector import batched_envs, single_env_factory
 
 MASK_KEY = "action_mask"
 
@@ -59,9 +62,9 @@ class PPOConfig(RunConfig):
     64-64 with Tanh)."""
 
     max_frames: int = option(100_000)
-    num_envs: int = (
-        8  # copies of the env stepped together (SerialEnv); frames_per_batch / num_envs steps each
-    )
+    # copies of the env stepped together (dmm_rl.runs.vector.batched_envs); frames_per_batch / num_envs
+    # steps each
+    num_envs: int = 8
     minibatch_size: int = 256
     epochs: int = 20
     gamma: float = 0.98
@@ -160,10 +163,11 @@ class PPO(Agent):
 
     @staticmethod
     def make_base_env(config: PPOConfig, make_env: EnvFactory) -> EnvBase:
-        """The envs PPO collects from: ``num_envs`` of ``make_env()`` in a ``SerialEnv`` (seeded ``seed``,
-        ``seed + 1``, ... by ``set_seed``, as SB3 seeds its ``DummyVecEnv``), or one; with collector
-        workers, one worker's share (the workers make their own; this one gives the specs)."""
-        return serial_envs(make_env, config.num_envs // config.collector_workers)
+        """The envs PPO collects from: ``num_envs`` of ``make_env()`` stepped together
+        (:func:`~dmm_rl.runs.vector.batched_envs`: the factory's batched env, else a ``SerialEnv``; both
+        seed copy ``i`` with the ``i``-th seed of TorchRL's seed chain from ``seed``), or one; with
+        collector workers, one worker's share (the workers make their own; this one gives the specs)."""
+        return batched_envs(make_env, config.num_envs // config.collector_workers)
 
     def __init__(self, config: PPOConfig, base_env: EnvBase) -> None:
         self.config = c = config
@@ -212,7 +216,7 @@ class PPO(Agent):
         for memory in (self.memory, self.visits):
             if memory is not None:
                 memory.share_memory()  # before the workers start: one memory in every process
-        make_env = self.base_env.create_env_fn[0] if isinstance(self.base_env, SerialEnv) else None
+        make_env = single_env_factory(self.base_env)
         if make_env is None:
             raise ValueError("PPO: collector workers need the env factory; give num_envs >= 2 per worker.")
         worker_env = functools.partial(
@@ -308,18 +312,13 @@ class PPO(Agent):
         return logs
 
 
-def serial_envs(make_env: EnvFactory, n: int) -> EnvBase:
-    """``n`` of ``make_env()`` in a ``SerialEnv``, or one."""
-    return make_env() if n == 1 else SerialEnv(n, make_env)
-
-
 def worker_training_env(
     agent_class: type, config: PPOConfig, make_env: EnvFactory, n: int, memory, visits=None
 ) -> EnvBase:
     """A collector worker's training env: ``n`` of ``make_env()`` with the agent's training transforms over
     ``memory`` (and ``visits``; shared), as the learner's process makes them
     (``agent_class.training_env``)."""
-    return agent_class.training_env(config, serial_envs(make_env, n), memory, visits)
+    return agent_class.training_env(config, batched_envs(make_env, n), memory, visits)
 
 
 # -- a run --------------------------------------------------------------------------------------------------

@@ -6,12 +6,11 @@ An algorithm module gives an agent class ``Agent(config, base_env)`` (:class:`dm
 
 from __future__ import annotations
 
-import functools
 import os
 from collections.abc import Callable
 
 import torch
-from torchrl.envs import DoubleToFloat, EnvBase, GymEnv, TransformedEnv
+from torchrl.envs import EnvBase, GymEnv, TransformedEnv
 
 from dmm_rl.runs import checkpoint
 from dmm_rl.runs.async_collection import AsyncCollection
@@ -19,6 +18,7 @@ from dmm_rl.runs.checkpoint import CheckpointError
 from dmm_rl.runs.checkpointer import Checkpointer, collection_state, load_collection_state
 from dmm_rl.runs.config import RunConfig, fingerprint
 from dmm_rl.runs.training import Trainer, TrainResult
+from dmm_rl.runs.vector import GymFactory, float32_observations
 
 EnvFactory = Callable[[], EnvBase]
 
@@ -107,10 +107,7 @@ def transform_state(env: EnvBase) -> dict:
 
 def gym_env(env_id: str) -> EnvBase:
     """TorchRL's ``GymEnv(env_id)``, its float64 observations (MuJoCo's) as float32 for the networks."""
-    env = GymEnv(env_id)
-    if any(spec.dtype == torch.float64 for spec in env.observation_spec.values(True, True)):
-        return TransformedEnv(env, DoubleToFloat())
-    return env
+    return float32_observations(GymEnv(env_id))
 
 
 def build(
@@ -127,12 +124,13 @@ def build(
         agent_class: builds the agent from ``(config, base_env)``.
         config: the run's settings.
         make_env: builds a fresh, untransformed env with an ``"observation"`` key; default
-            :func:`gym_env` of ``config.env_id``. With ``config.async_collection`` the collection worker
+            :func:`gym_env` of ``config.env_id`` (:class:`~dmm_rl.runs.vector.GymFactory`, which also
+            gives several copies as one batched env). With ``config.async_collection`` the collection worker
             builds its env with it too, so it must pickle (a module-level function or a partial of one).
         make_eval_env: builds the greedy evaluation and test env; default ``make_env``.
     """
     torch.manual_seed(config.seed)
-    make_env = make_env or functools.partial(gym_env, config.env_id)
+    make_env = make_env or GymFactory(config.env_id)  # gym_env's env, and a batched one (runs.vector)
     base_env, eval_env = agent_class.make_base_env(config, make_env), (make_eval_env or make_env)()
     base_env.set_seed(config.seed)
     eval_env.set_seed(config.seed + 10_000)
