@@ -13,7 +13,7 @@ from dmm_rl.agents import ppo as ppo_agent
 from dmm_rl.agents.lagrangian import LagrangianConfig
 from dmm_rl.agents.sb3_peer import train_sb3_ppo
 from dmm_rl.comparison.runner import Agent, Peer, peer
-from dmm_rl.runs.config import DMMConfig, ShieldConfig
+from dmm_rl.runs.config import DMMConfig, KeysConfig, ShieldConfig
 
 
 def dqn_agents(
@@ -22,7 +22,9 @@ def dqn_agents(
     """The DQN family on a task whose DMM is ``dmm``: ``dqn``; ``dmm``; the shaping forms ``dmm-contrast``
     (only the choice among actions penalised) and ``dmm-potential`` (potential-based); ``dmm-explore``
     (failure-aware exploration, beta 5, no shaping); the memory as a shield (``shield``, default
-    :class:`ShieldConfig`'s) alone, ``dmm-shield``, and with the penalty, ``dmm-shield-penalty``; the
+    :class:`ShieldConfig`'s) alone, ``dmm-shield``, and with the penalty, ``dmm-shield-penalty``, which
+    also comes with the memory's keys learned from the outcomes (:func:`keyed`): a danger classifier's
+    features, ``dmm-shield-penalty-keys``, and outcome-contrastive keys, ``dmm-shield-penalty-supcon``; the
     constrained peer ``dqn-lagrangian`` (``lagrangian_config``: the task's cost budget) and the
     learned-danger peer ``dqn-fear`` (Intrinsic Fear, :mod:`dmm_rl.agents.fear`'s defaults)."""
     shield = shield or ShieldConfig()
@@ -34,12 +36,25 @@ def dqn_agents(
         "dmm-explore": dataclasses.replace(dmm, lam=0.0, explore_beta=5.0),
         "dmm-shield": dataclasses.replace(dmm, lam=0.0, shield=shield),
         "dmm-shield-penalty": dataclasses.replace(dmm, shield=shield),
+        "dmm-shield-penalty-keys": keyed(dmm, shield, KeysConfig(design="classifier")),
+        "dmm-shield-penalty-supcon": keyed(dmm, shield, KeysConfig(design="contrastive")),
         "dqn-lagrangian": peer(lagrangian, lagrangian=lagrangian_config),
         "dqn-fear": FEAR,
     }
 
 
 FEAR = peer(fear)  # Intrinsic Fear at its module's defaults
+# the kernel's width between unit keys (distances in [0, 2]): chosen, not tuned; a failure's kernel is 0.5
+# at 0.35 (about 20 degrees apart) and 0.01 at 0.9
+KEY_SIGMA = 0.3
+
+
+def keyed(dmm: DMMConfig, shield: ShieldConfig, keys: KeysConfig) -> DMMConfig:
+    """The task's DMM with the shield and the penalty, its memory keyed by ``keys`` (learned from the
+    outcomes of the agent's states) in place of the task's state scale, at :data:`KEY_SIGMA`."""
+    return dataclasses.replace(
+        dmm, shield=shield, keys=keys, sigma=KEY_SIGMA, state_scale=None, running_scale=False
+    )
 
 
 PPO_NAMES = ("ppo", "ppo-dmm", "ppo-shield", "ppo-shield-penalty", "ppo-lagrangian")  # what ppo_agents makes
