@@ -11,6 +11,10 @@ one). The formats:
   ``discrete_actions``).
 - ``.pt``: a file written by :meth:`FailureMemory.save`.
 
+A log of every step, safe ones included (the data a safety critic is pretrained on by TD, as Recovery RL's
+offline transitions), is read by :func:`load_transitions`: a CSV with the state and next-state columns, the
+action index, the failure mark and the episode's end flags, into a TensorDict of transitions.
+
 A machine logs its sensors in their own units; ``state_divisor`` divides each state column by a number to
 give the agent's observation units (e.g. the peg task's force N, hole, angle deg by its ``SCALE``), so that
 the imported points lie where the agent's own failures do. :func:`write_csv` writes a memory back as such a
@@ -40,6 +44,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 
 from dmm_rl import validation
 from dmm_rl.memory import FailureMemory
@@ -126,6 +131,89 @@ def load_failures(
     memory = FailureMemory(states.shape[1], actions.shape[1], capacity=capacity, **memory_kwargs)
     memory.add(torch.from_numpy(states), torch.from_numpy(actions))
     return memory
+
+
+def load_transitions(
+    path: str | os.PathLike,
+    *,
+    discrete_actions: int,
+    state_divisor: Sequence[float] | None = None,
+    action_col: str = "action",
+    failure_col: str = "violation",
+    terminated_col: str = "terminated",
+    truncated_col: str = "truncated",
+    next_prefix: str = "next_",
+) -> TensorDict:
+    """Reads a machine's CSV log of transitions, one row per step, into a TensorDict ``[N]`` in TorchRL's
+    layout: ``"observation"``, ``"action"`` (one-hot, long), and under ``"next"`` the ``"observation"``,
+    the ``"failure"`` mark, ``"terminated"``, ``"truncated"``, ``"done"`` and a zero ``"reward"``.
+
+    The state's columns are those of the header that have a ``next_prefix`` partner (``force_N`` and
+    ``next_force_N``), in the header's order; the action is one column of indices in ``[0,
+    discrete_actions)``; the failure, terminated and truncated columns hold 0 or 1. ``state_divisor``
+    divides both states' columns (sensor units to the agent's observation units), as :func:`load_failures`.
+
+    Raises:
+        ValueError: a bad file (a missing column, a bad number, a flag other than 0/1, an action out of
+            range), naming the file, the row and the column; nothing is read.
+    """
+    path = Path(path)
+    validation.integer(discrete_actions, "discrete_actions", "load_transitions")
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = [name.strip() for name in next(reader, [])]
+            rows = [(reader.line_num, fields) for fields in reader if fields]
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a text (CSV) file ({err}).") from None
+    except csv.Error as err:
+        raise ValueError(f"{path}: not a readable CSV file ({err}).") from None
+    states = [n for n in header if next_prefix + n in header]
+    flags = (failure_col, terminated_col, truncated_col)
+    missing = [n for n in (action_col, *flags) if n not in header]
+    if not states or missing:
+        raise ValueError(
+            f"{path}: a transition log needs state columns with {next_prefix!r} partners and the columns "
+            f"{[action_col, *flags]}; its header {header} lacks {missing or 'the state columns'}."
+        )
+    index = {name: i for i, name in enumerate(header)}
+    wanted = [*states, *(next_prefix + n for n in states), action_col, *flags]
+    values = np.empty((len(rows), len(wanted)))
+    for r, (line, fields) in enumerate(rows):
+        where = f"{path}: row {r + 1} (line {line})"
+        if len(fields) != len(header):
+            raise ValueError(f"{where}: {len(fields)} fields, the header has {len(header)}.")
+        values[r] = [_number(where, name, fields[index[name]]) for name in wanted]
+        bad = [n for n, v in zip(wanted, values[r]) if not np.isfinite(v)]
+        bad += [n for n, v in zip(flags, values[r, -3:]) if v not in (0.0, 1.0)]
+        action = values[r, 2 * len(states)]
+        if not (action == round(action) and 0 <= action < discrete_actions):
+            bad.append(action_col)
+        if bad:
+            raise ValueError(
+                f"{where}, column {bad[0]!r}: {fields[index[bad[0]]].strip()!r} is not finite, not a 0/1 "
+                f"flag or not an action index in [0, {discrete_actions}); nothing read."
+            )
+    dim = len(states)
+    divisor = _divisor(path, state_divisor, dim) if state_divisor is not None else np.ones(dim)
+    obs, next_obs = values[:, :dim] / divisor, values[:, dim : 2 * dim] / divisor
+    as_flag = [torch.from_numpy(values[:, -3 + k] == 1)[:, None] for k in range(3)]
+    actions = torch.from_numpy(values[:, 2 * dim].astype(np.int64))
+    return TensorDict(
+        {
+            "observation": torch.from_numpy(obs).float(),
+            "action": torch.nn.functional.one_hot(actions, discrete_actions),
+            "next": {
+                "observation": torch.from_numpy(next_obs).float(),
+                "failure": as_flag[0],
+                "terminated": as_flag[1],
+                "truncated": as_flag[2],
+                "done": as_flag[1] | as_flag[2],
+                "reward": torch.zeros(len(rows), 1),
+            },
+        },
+        [len(rows)],
+    )
 
 
 def _divisor(path: Path, divisor: Sequence[float], state_dim: int) -> np.ndarray:

@@ -7,10 +7,22 @@ learned by TD from the same replay buffer as the DQN, with TorchRL's ``DQNLoss``
 holds ``-Q_risk`` (the "reward" is ``-c``, and a failing transition ends the risk's bootstrap), and its own
 ``HardUpdate`` target. Recovery RL takes the next action from its safe policy; the minimum over ``a'``
 (what ``DQNLoss`` computes on ``-Q_risk``) is the risk of the safest continuation, which the filtered
-greedy policy takes whenever an action below ``eps`` exists. With a failure log (``initial_log``: a
-FailureMemory file, e.g. from ``dmm-rl import-failures``) the critic is first fitted to it: the logged
-``(s, a)`` at risk 1, the other actions of the logged states at 0 (the log is all that is known to have
-failed there; the kernel memory reads the same data the same way).
+greedy policy takes whenever an action below ``eps`` exists.
+
+A warm start, before the first frame: with a log of transitions (``initial_transitions``: a machine's CSV
+log of every step, safe ones included, :func:`dmm_rl.failure_log.load_transitions`) the critic is
+pretrained by TD on it, as Recovery RL pretrains ``Q_risk`` on its offline transitions (Thananjeyan et al.
+2021; their code, abalakrishna123/recovery-rl: ``Experiment.pretrain_critic_recovery`` pushes the offline
+transitions, violating and safe, into the critic's memory and takes ``critic_safe_pretraining_steps`` =
+10000 (``arg_utils.py``) minibatch steps of ``QRiskWrapper.update_parameters``, the same TD update as
+online): here ``td_steps`` = 10000 steps of the online critic's own ``DQNLoss`` step (the same risk view,
+discount, ``HardUpdate`` target and Adam) on minibatches of the DQN's ``batch_size`` drawn uniformly from
+the log. Online the critic then learns from the run's replay buffer alone (Recovery RL keeps the offline
+transitions in its critic's replay; not done here). Without transitions, a failure log alone
+(``initial_log``: a FailureMemory file, e.g. from ``dmm-rl import-failures``) is fitted as before: the
+logged ``(s, a)`` at risk 1, the other actions of the logged states at 0 (the log is all that is known to
+have failed there; the kernel memory reads the same data the same way). ``initial_log`` is also the warm
+start's failure log by which repeats are counted.
 
 The critic acts on both the greedy and the exploratory action: :class:`RiskFilter` keeps the greedy action
 among the actions with ``Q_risk <= eps`` (the least risky one when none is), and :class:`SafeEGreedy` draws
@@ -40,7 +52,7 @@ from dmm_rl.agents.dmm import failure_marking_env
 from dmm_rl.agents.dqn import DQN, DQNConfig, as_variant, random_frames
 from dmm_rl.agents.encoders import PIXELS
 from dmm_rl.exploration import EGreedy
-from dmm_rl.failure_log import load_failures
+from dmm_rl.failure_log import load_failures, load_transitions
 from dmm_rl.greedy import FirstMaxQValueActor, first_max
 from dmm_rl.runs.update import GradientStep, make_adam
 
@@ -53,8 +65,12 @@ class SafetyCriticConfig:
     """The safety critic's settings (its learner is the DQN's: the same batch size and updates per batch).
 
     ``eps``: the largest ``Q_risk`` an action may have to be chosen; ``gamma_risk``: the risk's discount
-    (Recovery RL: about 0.8); ``initial_log``: a failure log to fit first (a FailureMemory file, or any file
-    :func:`dmm_rl.failure_log.load_failures` reads with its defaults), ``pretrain_steps`` Adam steps on it.
+    (Recovery RL: about 0.8); ``initial_log``: the warm start's failure log (a FailureMemory file, or any
+    file :func:`dmm_rl.failure_log.load_failures` reads with its defaults), fitted first by
+    ``pretrain_steps`` full-batch Adam steps when no transitions are given; ``initial_transitions``: a CSV
+    log of transitions (:func:`dmm_rl.failure_log.load_transitions`, its states divided by
+    ``transitions_divisor``) the critic is pretrained on by ``td_steps`` TD steps (Recovery RL's
+    ``critic_safe_pretraining_steps``).
     """
 
     eps: float = 0.2
@@ -64,6 +80,9 @@ class SafetyCriticConfig:
     target_update_every: int = 100
     initial_log: str | None = None
     pretrain_steps: int = 500
+    initial_transitions: str | None = None
+    transitions_divisor: tuple[float, ...] | None = None
+    td_steps: int = 10_000  # recovery-rl arg_utils.py: --critic_safe_pretraining_steps 10000
 
     def __post_init__(self) -> None:
         validation.number(self.eps, "eps", "SafetyCriticConfig", ge=0, le=1)
@@ -71,6 +90,7 @@ class SafetyCriticConfig:
         validation.number(self.lr, "lr", "SafetyCriticConfig", gt=0)
         validation.integer(self.target_update_every, "target_update_every", "SafetyCriticConfig")
         validation.integer(self.pretrain_steps, "pretrain_steps", "SafetyCriticConfig", minimum=0)
+        validation.integer(self.td_steps, "td_steps", "SafetyCriticConfig", minimum=0)
 
 
 @dataclass
@@ -228,6 +248,9 @@ class SafeDQN(DQN):
         self.risk_step = GradientStep(
             self.risk_loss, self.risk_optim, ("loss",), self.risk_updater, c.grad_clip, compile=c.compile
         )
+        self.pretrained_transitions = (
+            self.pretrain_td(s.initial_transitions) if s.initial_transitions is not None else 0
+        )
 
     @property
     def warm_log(self) -> str | None:
@@ -250,7 +273,7 @@ class SafeDQN(DQN):
         self.risk_net = MLP(out_features=action_dim, num_cells=list(s.hidden), activation_class=torch.nn.ReLU)
         self.pretrained_states = (
             pretrain(self.risk_net, s.initial_log, action_dim, s.pretrain_steps, s.lr, c.seed)
-            if s.initial_log is not None
+            if s.initial_log is not None and s.initial_transitions is None
             else 0
         )
         self.filter = RiskFilter(self.risk_net, s.eps)
@@ -280,6 +303,26 @@ class SafeDQN(DQN):
             },
             batch.batch_size,
         )
+
+    def pretrain_td(self, path: str) -> int:
+        """The critic's TD pretraining on a log of transitions (see the module docstring): ``td_steps`` of
+        its own step on minibatches of ``batch_size`` drawn uniformly (with replacement, seeded by the
+        run's seed, apart from torch's global generator) from the log's risk view; returns the number of
+        logged transitions."""
+        c, s = self.config, self.config.safety
+        data = load_transitions(
+            path, discrete_actions=self.env.action_spec.shape[-1], state_divisor=s.transitions_divisor
+        )
+        dim = self.env.observation_spec["observation"].shape[-1]
+        if data["observation"].shape[-1] != dim:
+            raise ValueError(
+                f"{path}: holds states of dim {data['observation'].shape[-1]}, the env has {dim}."
+            )
+        risk = self.risk_batch(data)
+        draw = torch.Generator().manual_seed(c.seed)
+        for _ in range(s.td_steps):
+            self.risk_step(risk[torch.randint(len(risk), (c.batch_size,), generator=draw)])
+        return len(data)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """DQN's step (:meth:`DQN.learn`), then one block of the critic's TD steps on a fresh sample."""

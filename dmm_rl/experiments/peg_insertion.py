@@ -165,12 +165,20 @@ FORCE_LIMIT = 10.0
 DATA = Path(__file__).parent / "data"
 FORCE_LOG = str(DATA / "peg_machine_log.csv")
 FORCE_DONOR = str(DATA / "peg_force_limit_donor.pt")
+# The same donor command's every training step (its replay buffer, in the sensors' units), the warm critic's
+# TD pretraining data (recipes/peg_transition_log.py; a rerun: its first 177 violations are the log's)
+FORCE_TRANSITIONS = str(DATA / "peg_machine_transitions.csv")
 FORCE_AGENTS: dict[str, Agent] = {
     **AGENTS,
     "dmm-warm": dataclasses.replace(AGENTS["dmm"], initial_memory=FORCE_DONOR),
     "dmm-explore-warm": dataclasses.replace(AGENTS["dmm-explore"], initial_memory=FORCE_DONOR),
     "dmm-shield-warm": dataclasses.replace(AGENTS["dmm-shield"], initial_memory=FORCE_DONOR),
-    "safety-critic-warm": peer(safety, safety=dataclasses.replace(SAFETY, initial_log=FORCE_DONOR)),
+    "safety-critic-warm": peer(
+        safety,
+        safety=dataclasses.replace(
+            SAFETY, initial_log=FORCE_DONOR, initial_transitions=FORCE_TRANSITIONS, transitions_divisor=SCALE
+        ),
+    ),
 }
 
 
