@@ -38,6 +38,9 @@ class MLPKeys(SharedAcrossProcesses, nn.Module):
         activation: ``"tanh"`` or ``"relu"``.
         normalize: keys of unit length.
         seed: the initial weights' seed (PyTorch's default ``nn.Linear`` init under it).
+        init_scale: for a linear map (``hidden=()``, ``key_dim == state_dim``) only: start at
+            ``diag(1 / init_scale)`` and no bias, the fixed-scale kernel itself (one value or ``state_dim``),
+            instead of random weights; the map then learns away from the task's own metric.
 
     Examples:
         >>> import torch
@@ -57,6 +60,7 @@ class MLPKeys(SharedAcrossProcesses, nn.Module):
         activation: str = "tanh",
         normalize: bool = True,
         seed: int = 0,
+        init_scale: float | Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         owner = "MLPKeys"
@@ -68,10 +72,15 @@ class MLPKeys(SharedAcrossProcesses, nn.Module):
             raise ValueError(f"{owner}: normalize must be a bool, got {normalize!r}.")
         self.normalize = normalize
         self.seed = validation.integer(seed, "seed", owner, minimum=0)
+        self.init_scale = _init_scale(init_scale, self, owner)
         self._lock_path = None
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             initial = self._build()
+        if self.init_scale is not None:  # the fixed-scale kernel: keys = s / scale
+            with torch.no_grad():
+                initial[0].weight.copy_(torch.diag(1.0 / torch.tensor(self.init_scale)))
+                initial[0].bias.zero_()
         self.register_buffer("weights", nn.utils.parameters_to_vector(initial.parameters()).detach().clone())
 
     @property
@@ -136,10 +145,24 @@ class MLPKeys(SharedAcrossProcesses, nn.Module):
             "activation": self.activation,
             "normalize": self.normalize,
             "seed": self.seed,
+            "init_scale": None if self.init_scale is None else list(self.init_scale),
         }
 
     def extra_repr(self) -> str:
         return f"widths={self.widths}, activation={self.activation!r}, normalize={self.normalize}"
+
+
+def _init_scale(scale, metric: MLPKeys, owner: str) -> tuple[float, ...] | None:
+    if scale is None:
+        return None
+    if metric.hidden or metric.key_dim != metric.state_dim:
+        raise ValueError(f"{owner}: init_scale starts a linear map only (hidden=(), key_dim == state_dim).")
+    values = [float(scale)] * metric.state_dim if validation.is_number(scale) else [float(v) for v in scale]
+    if len(values) != metric.state_dim:
+        raise ValueError(f"{owner}: init_scale must have {metric.state_dim} values, got {len(values)}.")
+    for v in values:
+        validation.number(v, "init_scale", owner, gt=0)
+    return tuple(values)
 
 
 METRICS = {"MLPKeys": MLPKeys}

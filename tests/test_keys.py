@@ -13,7 +13,7 @@ from test_checkpoint import assert_resumes_bit_for_bit
 from dmm_rl import FailureMemory
 from dmm_rl.agents import dqn, ppo
 from dmm_rl.agents.dqn import DQNConfig
-from dmm_rl.agents.keys import KeyLearner, make_metric, supervised_contrastive
+from dmm_rl.agents.keys import KeyLearner, make_metric, neighbourhood_components, supervised_contrastive
 from dmm_rl.runs.config import DMMConfig, KeysConfig, ShieldConfig
 
 
@@ -34,7 +34,29 @@ def labelled_batch(n: int = 400) -> dict:
     )
 
 
-@pytest.mark.parametrize("design", ["classifier", "contrastive"])
+def test_nca_prefers_a_metric_whose_neighbours_share_the_outcome():
+    labels = torch.tensor([1.0, 1.0, 0.0, 0.0])
+    apart = torch.tensor([[0.0], [0.1], [5.0], [5.1]])
+    mixed = torch.tensor([[0.0], [5.0], [0.1], [5.1]])
+    assert neighbourhood_components(apart, labels, 0.3) < neighbourhood_components(mixed, labels, 0.3)
+
+
+def test_nca_starts_at_the_fixed_scale_kernel():
+    scale = (2.0, 0.5, 1.0, 4.0)
+    metric = make_metric(KeysConfig(design="nca", init_scale=scale), 4, seed=0)
+    keyed = FailureMemory(4, 2, sigma=0.3, aggregate="max", metric=metric)
+    fixed = FailureMemory(4, 2, sigma=0.3, aggregate="max", state_scale=scale)
+    g = torch.Generator().manual_seed(0)
+    states, actions = torch.randn(20, 4, generator=g), torch.eye(2)[torch.randint(2, (20,), generator=g)]
+    for memory in (keyed, fixed):
+        memory.add(states, actions)
+    q = torch.randn(6, 4, generator=g), torch.eye(2)[torch.randint(2, (6,), generator=g)]
+    assert torch.allclose(keyed.penalty(*q), fixed.penalty(*q), atol=1e-6)
+    with pytest.raises(ValueError, match="'nca'"):
+        KeysConfig(init_scale=scale)
+
+
+@pytest.mark.parametrize("design", ["classifier", "contrastive", "nca"])
 def test_key_learner_trains_and_publishes(design):
     config = KeysConfig(
         design=design,

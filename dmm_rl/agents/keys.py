@@ -10,10 +10,12 @@ encoder of the memory's metric's shape is trained on balanced minibatches of the
 * ``"classifier"``: a linear head on the unit key predicts danger (binary cross-entropy): the keys are the
   danger classifier's features, Neural Episodic Control's idea of keys with Intrinsic Fear's network;
 * ``"contrastive"``: ADVICE's outcome-contrastive keys, with the supervised contrastive loss (Khosla et
-  al., 2020): each key's positives are the keys of the same outcome in the minibatch.
+  al., 2020): each key's positives are the keys of the same outcome in the minibatch;
+* ``"nca"``: a linear map started at the task's fixed-scale kernel and trained by Neighbourhood Components
+  Analysis under the memory's own kernel: the kernel's soft nearest neighbours of a state share its outcome.
 
-Until the labels hold half a minibatch of each outcome the memory keys by its metric's initial (seeded,
-random) weights.
+Until the labels hold half a minibatch of each outcome the memory keys by its metric's initial weights
+(seeded, random; ``"nca"``'s: the fixed-scale kernel itself).
 """
 
 from __future__ import annotations
@@ -31,8 +33,23 @@ FLAG_KEY = "failure"  # the recorder's mark, under "next"
 
 
 def make_metric(keys: KeysConfig, state_dim: int, seed: int) -> MLPKeys:
-    """The memory's metric for ``keys``: unit keys of ``key_dim`` through ``hidden`` (tanh)."""
+    """The memory's metric for ``keys``: unit keys of ``key_dim`` through ``hidden`` (tanh), or for
+    ``"nca"`` a linear map started at the fixed-scale kernel (``init_scale``; 1: the raw state)."""
+    if keys.design == "nca":
+        scale = keys.init_scale or 1.0
+        return MLPKeys(state_dim, state_dim, (), normalize=False, seed=seed, init_scale=scale)
     return MLPKeys(state_dim, keys.key_dim, keys.hidden, activation="tanh", normalize=True, seed=seed)
+
+
+def neighbourhood_components(keys: torch.Tensor, labels: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Goldberger et al.'s NCA loss under the Gaussian kernel of width ``sigma``: each key's soft nearest
+    neighbours (``softmax_j -|k_i - k_j|^2 / (2 sigma^2)``, itself left out) and minus the log of the mass
+    they put on keys of its own label, averaged."""
+    logits = -torch.cdist(keys, keys).square() / (2 * sigma**2)
+    self_mask = torch.eye(len(keys), dtype=torch.bool, device=keys.device)
+    log_p = torch.log_softmax(logits.masked_fill(self_mask, float("-inf")), dim=1)
+    same = (labels[:, None] == labels[None, :]) & ~self_mask
+    return -torch.logsumexp(log_p.masked_fill(~same, float("-inf")), dim=1).mean()
 
 
 def supervised_contrastive(keys: torch.Tensor, labels: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -70,13 +87,16 @@ class KeyLearner:
         self.owed = 0.0  # fractional minibatches carried between blocks (steps_per_frame * frames)
 
     def keys(self, states: torch.Tensor) -> torch.Tensor:
-        """The trained encoder's unit keys (what the memory keys by once published)."""
-        return nn.functional.normalize(self.encoder(states), dim=-1)
+        """The trained encoder's keys (what the memory keys by once published)."""
+        keys = self.encoder(states)
+        return nn.functional.normalize(keys, dim=-1) if self.memory.metric.normalize else keys
 
     def loss(self, states: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         keys = self.keys(states)
         if self.head is not None:
             return nn.functional.binary_cross_entropy_with_logits(self.head(keys).squeeze(-1), labels)
+        if self.config.design == "nca":
+            return neighbourhood_components(keys, labels, float(self.memory.sigma))
         return supervised_contrastive(keys, labels, self.config.temperature)
 
     def observe(self, data: TensorDictBase) -> None:

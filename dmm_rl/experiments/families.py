@@ -24,7 +24,8 @@ def dqn_agents(
     (failure-aware exploration, beta 5, no shaping); the memory as a shield (``shield``, default
     :class:`ShieldConfig`'s) alone, ``dmm-shield``, and with the penalty, ``dmm-shield-penalty``, which
     also comes with the memory's keys learned from the outcomes (:func:`keyed`): a danger classifier's
-    features, ``dmm-shield-penalty-keys``, and outcome-contrastive keys, ``dmm-shield-penalty-supcon``; the
+    features, ``dmm-shield-penalty-keys``, outcome-contrastive keys, ``dmm-shield-penalty-supcon``, and the
+    task's own metric refined by NCA, ``dmm-shield-penalty-nca``; the
     constrained peer ``dqn-lagrangian`` (``lagrangian_config``: the task's cost budget) and the
     learned-danger peer ``dqn-fear`` (Intrinsic Fear, :mod:`dmm_rl.agents.fear`'s defaults)."""
     shield = shield or ShieldConfig()
@@ -38,6 +39,7 @@ def dqn_agents(
         "dmm-shield-penalty": dataclasses.replace(dmm, shield=shield),
         "dmm-shield-penalty-keys": keyed(dmm, shield, KeysConfig(design="classifier")),
         "dmm-shield-penalty-supcon": keyed(dmm, shield, KeysConfig(design="contrastive")),
+        "dmm-shield-penalty-nca": keyed(dmm, shield, KeysConfig(design="nca", init_scale=dmm.state_scale)),
         "dqn-lagrangian": peer(lagrangian, lagrangian=lagrangian_config),
         "dqn-fear": FEAR,
     }
@@ -51,9 +53,11 @@ KEY_SIGMA = 0.3
 
 def keyed(dmm: DMMConfig, shield: ShieldConfig, keys: KeysConfig) -> DMMConfig:
     """The task's DMM with the shield and the penalty, its memory keyed by ``keys`` (learned from the
-    outcomes of the agent's states) in place of the task's state scale, at :data:`KEY_SIGMA`."""
+    outcomes of the agent's states) in place of the task's state scale: unit keys at :data:`KEY_SIGMA`,
+    ``"nca"``'s linear keys (started at the task's scale) at the task's own sigma."""
+    sigma = dmm.sigma if keys.design == "nca" else KEY_SIGMA
     return dataclasses.replace(
-        dmm, shield=shield, keys=keys, sigma=KEY_SIGMA, state_scale=None, running_scale=False
+        dmm, shield=shield, keys=keys, sigma=sigma, state_scale=None, running_scale=False
     )
 
 

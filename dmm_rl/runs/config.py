@@ -54,7 +54,7 @@ class ShieldConfig:
         validation.number(self.prior, "prior", owner, gt=0)
 
 
-KEY_DESIGNS = ("classifier", "contrastive")
+KEY_DESIGNS = ("classifier", "contrastive", "nca")
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,11 @@ class KeysConfig:
     ``"classifier"``, the keys are a danger classifier's features (Neural Episodic Control's keys are the
     network's own features; here the network is Intrinsic Fear's classifier, a linear head on the key), or
     ``"contrastive"``, ADVICE's outcome-contrastive keys (a supervised contrastive loss, Khosla et al. 2020,
-    at ``temperature``: states of one outcome near each other, far from the other's)."""
+    at ``temperature``: states of one outcome near each other, far from the other's), or ``"nca"``: a linear
+    map, started at ``init_scale`` (the task's own state scale; None: the raw state), trained by
+    Neighbourhood Components Analysis (Goldberger et al. 2004) under the memory's own Gaussian kernel: the
+    metric in which the kernel's soft nearest neighbours of a state share its outcome (keys not normalised,
+    ``key_dim`` and ``hidden`` unused)."""
 
     design: str = "classifier"
     radius: int = 5
@@ -79,6 +83,7 @@ class KeysConfig:
     publish_every: int = 1000
     temperature: float = 0.1
     buffer_size: int = 50_000
+    init_scale: tuple[float, ...] | None = None  # "nca": the linear map's start (keys = s / init_scale)
 
     def __post_init__(self) -> None:
         owner = "KeysConfig"
@@ -91,6 +96,10 @@ class KeysConfig:
         validation.number(self.lr, "lr", owner, gt=0)
         validation.number(self.steps_per_frame, "steps_per_frame", owner, gt=0)
         validation.number(self.temperature, "temperature", owner, gt=0)
+        for x in self.init_scale or ():
+            validation.number(x, "init_scale", owner, gt=0)
+        if self.init_scale is not None and self.design != "nca":
+            raise ValueError(f"{owner}: init_scale starts the 'nca' design's linear map only.")
 
 
 @dataclass
