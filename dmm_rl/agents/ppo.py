@@ -47,7 +47,7 @@ from dmm_rl.agents.encoders import value_network
 from dmm_rl.greedy import FirstMaxMaskedOneHotCategorical, FirstMaxOneHotCategorical, first_max
 from dmm_rl.runs.config import DMMConfig, RunConfig, option
 from dmm_rl.runs.run import Agent, EnvFactory
-from dmm_rl.runs.update import GradientStep
+from dmm_rl.runs.update import GradientStep, make_adam
 from dmm_rl.runs.vector import batched_envs, single_env_factory
 
 MASK_KEY = "action_mask"
@@ -194,8 +194,11 @@ class PPO(Agent):
             critic_coeff=c.critic_coef,
             loss_critic_type="l2",
             normalize_advantage=True,
+            # the networks themselves, not functional copies of their parameters swapped in at each call:
+            # the same parameters and outputs bit for bit, a tenth less time a minibatch on a CPU
+            functional=False,
         )
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=c.lr, eps=1e-5, fused=c.fused_adam or None)
+        self.optim = make_adam(self.loss.parameters(), c.lr, c.fused_adam, eps=1e-5)
         terms = ("loss_objective", "loss_critic", *(("loss_entropy",) if c.entropy_coef > 0 else ()))
         self.step = GradientStep(self.loss, self.optim, terms, None, c.max_grad_norm, compile=c.compile)
 
