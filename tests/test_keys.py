@@ -14,6 +14,7 @@ from dmm_rl import FailureMemory
 from dmm_rl.agents import dqn, ppo
 from dmm_rl.agents.dqn import DQNConfig
 from dmm_rl.agents.keys import KeyLearner, make_metric, neighbourhood_components, supervised_contrastive
+from dmm_rl.agents.outcomes import OutcomeLabels
 from dmm_rl.runs.config import DMMConfig, KeysConfig, ShieldConfig
 
 
@@ -30,8 +31,25 @@ def labelled_batch(n: int = 400) -> dict:
     states = torch.randn(n, 2, generator=g)
     failed = states[:, 0] > 1.5
     return TensorDict(
-        {"observation": states, "next": {"failure": failed[:, None], "done": failed[:, None]}}, [n]
+        {
+            "observation": states,
+            "action": torch.ones(n, 1),
+            "next": {"failure": failed[:, None], "done": failed[:, None]},
+        },
+        [n],
     )
+
+
+def test_outcome_labels_of_pairs_keep_the_action():
+    data = labelled_batch(50)
+    data["action"] = torch.arange(50.0)[:, None]
+    labels = OutcomeLabels(radius=2, buffer_size=100, batch_size=4, action_key="action")
+    labels.observe(data)
+    danger = labels.danger.storage[: len(labels.danger)]
+    assert danger.shape[1] == 3
+    failed = data["next", "failure"].reshape(-1).nonzero().reshape(-1)
+    want = {float(i) for f in failed.tolist() for i in (f - 1, f) if i >= 0}
+    assert set(danger[:, 2].tolist()) <= want and len(danger) > 0
 
 
 def test_nca_prefers_a_metric_whose_neighbours_share_the_outcome():
@@ -56,9 +74,11 @@ def test_nca_starts_at_the_fixed_scale_kernel():
         KeysConfig(init_scale=scale)
 
 
+@pytest.mark.parametrize("pairs", [False, True], ids=["states", "pairs"])
 @pytest.mark.parametrize("design", ["classifier", "contrastive", "nca"])
-def test_key_learner_trains_and_publishes(design):
+def test_key_learner_trains_and_publishes(design, pairs):
     config = KeysConfig(
+        pairs=pairs,
         design=design,
         radius=1,
         key_dim=2,

@@ -41,11 +41,17 @@ def make_metric(keys: KeysConfig, state_dim: int, seed: int) -> MLPKeys:
     return MLPKeys(state_dim, keys.key_dim, keys.hidden, activation="tanh", normalize=True, seed=seed)
 
 
-def neighbourhood_components(keys: torch.Tensor, labels: torch.Tensor, sigma: float) -> torch.Tensor:
+def neighbourhood_components(
+    keys: torch.Tensor, labels: torch.Tensor, sigma: float, actions: torch.Tensor | None = None
+) -> torch.Tensor:
     """Goldberger et al.'s NCA loss under the Gaussian kernel of width ``sigma``: each key's soft nearest
-    neighbours (``softmax_j -|k_i - k_j|^2 / (2 sigma^2)``, itself left out) and minus the log of the mass
-    they put on keys of its own label, averaged."""
-    logits = -torch.cdist(keys, keys).square() / (2 * sigma**2)
+    neighbours (``softmax_j -|k_i - k_j|^2 / (2 sigma^2)``, itself left out; with ``actions``, the memory's
+    kernel's action term added to the distance) and minus the log of the mass they put on keys of its own
+    label, averaged."""
+    d2 = torch.cdist(keys, keys).square()
+    if actions is not None:
+        d2 = d2 + torch.cdist(actions, actions).square()
+    logits = -d2 / (2 * sigma**2)
     self_mask = torch.eye(len(keys), dtype=torch.bool, device=keys.device)
     log_p = torch.log_softmax(logits.masked_fill(self_mask, float("-inf")), dim=1)
     same = (labels[:, None] == labels[None, :]) & ~self_mask
@@ -53,9 +59,9 @@ def neighbourhood_components(keys: torch.Tensor, labels: torch.Tensor, sigma: fl
 
 
 def supervised_contrastive(keys: torch.Tensor, labels: torch.Tensor, temperature: float) -> torch.Tensor:
-    """Khosla et al.'s supervised contrastive loss of unit ``keys [B, D]`` with ``labels [B]``: for each
-    anchor, the mean over its positives (the other keys of its label) of ``-log softmax`` of its
-    similarities to every other key."""
+    """Khosla et al.'s supervised contrastive loss of unit ``keys [B, D]`` with ``labels [B]`` (any values
+    compared for equality, e.g. an outcome and an action): for each anchor, the mean over its positives
+    (the other keys of its label) of ``-log softmax`` of its similarities to every other key."""
     logits = keys @ keys.t() / temperature
     self_mask = torch.eye(len(keys), dtype=torch.bool, device=keys.device)
     logits = logits.masked_fill(self_mask, float("-inf"))
@@ -78,9 +84,11 @@ class KeyLearner:
             raise ValueError("KeyLearner: the memory has no metric to learn (made with metric=None).")
         self.config = c = config
         self.memory = memory
-        self.labels = OutcomeLabels(c.radius, c.buffer_size, c.batch_size, flag_key=FLAG_KEY)
+        action_key = "action" if c.pairs else None
+        self.labels = OutcomeLabels(c.radius, c.buffer_size, c.batch_size, FLAG_KEY, action_key=action_key)
         self.encoder = memory.metric.encoder().float()
-        self.head = nn.Linear(c.key_dim, 1) if c.design == "classifier" else None
+        head_in = memory.metric.key_dim + (memory.action_dim if c.pairs else 0)
+        self.head = nn.Linear(head_in, 1) if c.design == "classifier" else None
         params = list(self.encoder.parameters()) + (list(self.head.parameters()) if self.head else [])
         self.optim = torch.optim.Adam(params, lr=c.lr)
         self.since_publish = 0
@@ -91,12 +99,17 @@ class KeyLearner:
         keys = self.encoder(states)
         return nn.functional.normalize(keys, dim=-1) if self.memory.metric.normalize else keys
 
-    def loss(self, states: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        keys = self.keys(states)
+    def loss(self, rows: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """The design's loss on labelled rows: states, or state-action pairs (``pairs``)."""
+        n = self.memory.state_dim
+        keys, actions = self.keys(rows[:, :n]), (rows[:, n:] if self.config.pairs else None)
         if self.head is not None:
-            return nn.functional.binary_cross_entropy_with_logits(self.head(keys).squeeze(-1), labels)
+            inputs = keys if actions is None else torch.cat([keys, actions], -1)
+            return nn.functional.binary_cross_entropy_with_logits(self.head(inputs).squeeze(-1), labels)
         if self.config.design == "nca":
-            return neighbourhood_components(keys, labels, float(self.memory.sigma))
+            return neighbourhood_components(keys, labels, float(self.memory.sigma), actions)
+        if actions is not None:  # positives: the same outcome of the same action
+            labels = labels * (actions.shape[1] + 1) + actions.argmax(-1)
         return supervised_contrastive(keys, labels, self.config.temperature)
 
     def observe(self, data: TensorDictBase) -> None:

@@ -25,6 +25,8 @@ class OutcomeLabels:
         batch_size: the states of a balanced minibatch (half danger, half safe).
         flag_key: the failure mark under ``"next"`` (a :class:`~dmm_rl.FailureRecorder`'s).
         observation_key: the state.
+        action_key: None (states are labelled), or where the action lives: then each row labelled is the
+            state-action pair ``[s_t, a_t]`` (ADVICE's labels: what taking ``a_t`` in ``s_t`` led to).
     """
 
     def __init__(
@@ -34,12 +36,13 @@ class OutcomeLabels:
         batch_size: int,
         flag_key: str = "failure",
         observation_key: str = "observation",
+        action_key: str | None = None,
     ) -> None:
         owner = "OutcomeLabels"
         self.radius = validation.integer(radius, "radius", owner)
         self.batch_size = validation.integer(batch_size, "batch_size", owner, minimum=2)
         validation.integer(buffer_size, "buffer_size", owner)
-        self.flag_key, self.observation_key = flag_key, observation_key
+        self.flag_key, self.observation_key, self.action_key = flag_key, observation_key, action_key
         self.danger, self.safe = (
             ReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size // 2) for _ in range(2)
         )
@@ -55,7 +58,12 @@ class OutcomeLabels:
         for queue, trail in zip(self.pending, envs):
             failed = trail["next", self.flag_key].reshape(-1).tolist()
             done = trail["next", "done"].reshape(-1).tolist()
-            for state, fail, end in zip(trail[self.observation_key], failed, done):
+            rows = trail[self.observation_key].reshape(trail.shape[0], -1)
+            if self.action_key is not None:
+                rows = torch.cat(
+                    [rows, trail[self.action_key].reshape(trail.shape[0], -1).to(rows.dtype)], -1
+                )
+            for state, fail, end in zip(rows, failed, done):
                 queue.append(state)
                 if fail:
                     danger += queue

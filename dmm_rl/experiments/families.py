@@ -25,7 +25,8 @@ def dqn_agents(
     :class:`ShieldConfig`'s) alone, ``dmm-shield``, and with the penalty, ``dmm-shield-penalty``, which
     also comes with the memory's keys learned from the outcomes (:func:`keyed`): a danger classifier's
     features, ``dmm-shield-penalty-keys``, outcome-contrastive keys, ``dmm-shield-penalty-supcon``, and the
-    task's own metric refined by NCA, ``dmm-shield-penalty-nca``; the
+    task's own metric refined by NCA, ``dmm-shield-penalty-nca``, on state-action outcomes
+    ``dmm-shield-penalty-nca-pairs``; the
     constrained peer ``dqn-lagrangian`` (``lagrangian_config``: the task's cost budget) and the
     learned-danger peer ``dqn-fear`` (Intrinsic Fear, :mod:`dmm_rl.agents.fear`'s defaults)."""
     shield = shield or ShieldConfig()
@@ -40,6 +41,9 @@ def dqn_agents(
         "dmm-shield-penalty-keys": keyed(dmm, shield, KeysConfig(design="classifier")),
         "dmm-shield-penalty-supcon": keyed(dmm, shield, KeysConfig(design="contrastive")),
         "dmm-shield-penalty-nca": keyed(dmm, shield, KeysConfig(design="nca", init_scale=dmm.state_scale)),
+        "dmm-shield-penalty-nca-pairs": keyed(
+            dmm, shield, KeysConfig(design="nca", init_scale=dmm.state_scale, pairs=True)
+        ),
         "dqn-lagrangian": peer(lagrangian, lagrangian=lagrangian_config),
         "dqn-fear": FEAR,
     }

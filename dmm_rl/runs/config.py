@@ -84,6 +84,9 @@ class KeysConfig:
     temperature: float = 0.1
     buffer_size: int = 50_000
     init_scale: tuple[float, ...] | None = None  # "nca": the linear map's start (keys = s / init_scale)
+    # label state-action pairs (ADVICE's labels), the losses' distance with the memory's action term, not
+    # states alone (Intrinsic Fear's)
+    pairs: bool = False
 
     def __post_init__(self) -> None:
         owner = "KeysConfig"
