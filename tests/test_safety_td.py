@@ -105,7 +105,7 @@ def test_td_pretraining_learns_the_logged_transitions_risks(tmp_path):
     assert risk[3, 0] == pytest.approx(gamma * 1.0, abs=0.1)  # a truncation is bootstrapped, not an end
 
 
-def test_td_pretraining_is_seeded_and_leaves_torchs_generator_alone(tmp_path):
+def test_td_pretraining_is_seeded_and_leaves_torchs_generator_and_threads_alone(tmp_path):
     log = write_log(tmp_path / "log.csv")
     nets = []
     for _ in range(2):
@@ -114,8 +114,10 @@ def test_td_pretraining_is_seeded_and_leaves_torchs_generator_alone(tmp_path):
         nets.append(agent.risk_net(torch.tensor([A, B])))
         after = torch.rand(1)
     torch.manual_seed(1)
+    threads = torch.get_num_threads()
     cartpole_critic(log, td_steps=0)
     assert torch.equal(nets[0], nets[1]) and torch.equal(torch.rand(1), after)
+    assert torch.get_num_threads() == threads  # the run's threads while pretraining, then given back
 
 
 def test_without_transitions_the_failure_points_are_fitted_as_before(tmp_path):

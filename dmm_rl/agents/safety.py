@@ -307,8 +307,9 @@ class SafeDQN(DQN):
     def pretrain_td(self, path: str) -> int:
         """The critic's TD pretraining on a log of transitions (see the module docstring): ``td_steps`` of
         its own step on minibatches of ``batch_size`` drawn uniformly (with replacement, seeded by the
-        run's seed, apart from torch's global generator) from the log's risk view; returns the number of
-        logged transitions."""
+        run's seed, apart from torch's global generator) from the log's risk view, on the run's
+        ``num_threads`` (many threads on a tiny net are slower by far); returns the number of logged
+        transitions."""
         c, s = self.config, self.config.safety
         data = load_transitions(
             path, discrete_actions=self.env.action_spec.shape[-1], state_divisor=s.transitions_divisor
@@ -320,8 +321,13 @@ class SafeDQN(DQN):
             )
         risk = self.risk_batch(data)
         draw = torch.Generator().manual_seed(c.seed)
-        for _ in range(s.td_steps):
-            self.risk_step(risk[torch.randint(len(risk), (c.batch_size,), generator=draw)])
+        threads = torch.get_num_threads()
+        torch.set_num_threads(c.num_threads)  # the run's threads, as its Trainer sets them (built after)
+        try:
+            for _ in range(s.td_steps):
+                self.risk_step(risk[torch.randint(len(risk), (c.batch_size,), generator=draw)])
+        finally:
+            torch.set_num_threads(threads)
         return len(data)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
