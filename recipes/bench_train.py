@@ -23,8 +23,9 @@ step. ``--blocks`` also times each training block of a sequential run of ``dqn``
 ``dqn +fused +compile`` and SB3, its collection and its learning apart (seconds against the frames, in the
 JSON), each run in a fresh process of its own, to see where a long run's time goes (``--rounds 0``: only
 that). The peg task: the recipe's settings (an env step is a whole MuJoCo motion), sequential vs
-asynchronous. PPO (``--task ppo``): rl-zoo's CartPole PPO (8 envs, 20 epochs of one 256-frame minibatch
-per batch), plain, with the bounded penalty and with the shield and the penalty (memories pre-filled as
+asynchronous. PPO (``--task ppo``): rl-zoo's CartPole PPO (8 envs in one batched env, 20 epochs of one
+256-frame minibatch per batch), plain (eager, and ``+fused +compile`` as ``--fast`` runs it), with the
+bounded penalty, with the shield alone and with the shield and the penalty (memories pre-filled as
 DQN-DMM's), against SB3's PPO with the same settings. Prints env steps/s per contender (median over rounds)
 and the ratios to the first contender and to SB3's; writes results/bench/train.json (peg: train_peg.json,
 PPO: train_ppo.json).
@@ -228,12 +229,18 @@ def ppo_contenders(args: argparse.Namespace, tmp: Path) -> dict:
 
     base = timed(ppo.PPOConfig(), args.frames)
     contenders = {"ppo": lambda seed: ppo.train(dataclasses.replace(base, seed=seed)).env_steps_per_s}
+    if args.compile:  # --fast: fused Adam and the compiled step (its compile, from the disk cache, counted)
+        fast = dataclasses.replace(base, fused_adam=True, compile=True)
+        contenders["ppo +fused +compile"] = lambda seed: (
+            ppo.train(dataclasses.replace(fast, seed=seed)).env_steps_per_s
+        )
     for n in args.sizes:
         dmm = dataclasses.replace(
             AGENTS["dmm"], capacity=2 * n, initial_memory=prefilled_memory(n, tmp / f"m{n}.pt")
         )
         for name, d in (
             ("ppo-dmm", dmm),
+            ("ppo-shield", dataclasses.replace(dmm, lam=0.0, shield=ShieldConfig())),
             ("ppo-shield-penalty", dataclasses.replace(dmm, shield=ShieldConfig())),
         ):
             contenders[f"{name}@{n:.0e}"] = lambda seed, d=d: (
@@ -247,23 +254,28 @@ def ppo_contenders(args: argparse.Namespace, tmp: Path) -> dict:
 
 
 def speed_table(speeds: dict[str, list[float]]) -> list[dict]:
-    """Each contender's median env steps/s over the rounds, and its ratios to the first contender (``dqn``,
-    ``ppo``) and to SB3's (``sb3``, ``sb3-ppo``)."""
-    median = {name: statistics.median(v) for name, v in speeds.items()}
-    first = next(iter(median))
-    rows = [
-        {
-            "contender": n,
-            "env_steps_per_s": round(m),
-            f"vs_{first}": round(m / median[first], 3),
-            "all_rounds": [round(v) for v in speeds[n]],
+    """Each contender's median env steps/s over the rounds, and the median over the rounds of its ratio to
+    the first contender (``dqn``, ``ppo``) and to SB3's (``sb3``, ``sb3-ppo``) in the same round (the
+    contenders of a round ran minutes apart, so a round's ratios hold better than the medians' on a noisy
+    machine)."""
+    first = next(iter(speeds))
+    peer = next((p for p in ("sb3", "sb3-ppo") if p in speeds), None)
+
+    def ratios(name: str, to: str) -> list[float]:
+        return [a / b for a, b in zip(speeds[name], speeds[to], strict=True)]
+
+    rows = []
+    for name, values in speeds.items():
+        row = {
+            "contender": name,
+            "env_steps_per_s": round(statistics.median(values)),
+            f"vs_{first}": round(statistics.median(ratios(name, first)), 3),
+            "all_rounds": [round(v) for v in values],
         }
-        for n, m in median.items()
-    ]
-    peer = next((p for p in ("sb3", "sb3-ppo") if p in median), None)
-    if peer is not None:
-        for row in rows:
-            row["vs_sb3"] = round(median[row["contender"]] / median[peer], 3)
+        if peer is not None:
+            row["vs_sb3_per_round"] = [round(r, 2) for r in ratios(name, peer)]
+            row["vs_sb3"] = round(statistics.median(ratios(name, peer)), 3)
+        rows.append(row)
     return rows
 
 
