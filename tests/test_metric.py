@@ -14,6 +14,7 @@ from torchrl.envs.utils import check_env_specs
 from dmm_rl import DMMReward, FailureMemory, FailureRecorder, FailureShield
 from dmm_rl.metrics import MLPKeys, metric_from_config
 from dmm_rl.penalty import EVERY, ActionSpace, FailurePenalty
+from dmm_rl.transforms import RateShield
 
 
 def keyed_memory(**kwargs) -> FailureMemory:
@@ -192,6 +193,12 @@ def test_bad_metrics_are_refused_by_name():
     with pytest.raises(ValueError, match="NaN or inf keys"):
         memory.add(*points(1))
     assert len(memory) == 3  # the refused add wrote nothing
+
+
+def test_the_rate_shield_refuses_learned_keys():
+    keyed = FailureMemory(4, 2, aggregate="sum", metric=MLPKeys(4, 3))
+    with pytest.raises(ValueError, match="one space"):
+        RateShield(keyed, FailureMemory(4, 2, aggregate="sum"))
 
 
 def test_metric_output_dims_change_is_refused():

@@ -283,6 +283,11 @@ class RateShield(FailureShield):
         )
         if not same:
             raise ValueError("RateShield: visits must have the memory's dims, sigma and state_scale.")
+        if memory.metric is not None or visits.metric is not None:
+            raise ValueError(
+                "RateShield: the failures and the visits must be counted in one space; a memory with a "
+                "learned metric is not supported here (use FailureShield)."
+            )
         self.visits = visits
         if self.learn:  # each step's (s, a) is a visit
             self.in_keys = [*self.in_keys, self.observation_key, self.action_key]
