@@ -24,7 +24,8 @@ step. ``--blocks`` also times each training block of a sequential run of ``dqn``
 JSON), each run in a fresh process of its own, to see where a long run's time goes (``--rounds 0``: only
 that). The peg task: the recipe's settings (an env step is a whole MuJoCo motion), sequential vs
 asynchronous. PPO (``--task ppo``): rl-zoo's CartPole PPO (8 envs in one batched env, 20 epochs of one
-256-frame minibatch per batch), plain (eager, and ``+fused +compile`` as ``--fast`` runs it), with the
+256-frame minibatch per batch), plain (eager; over a ``SerialEnv``, as before the batched env; and
+``+fused +compile`` as ``--fast`` runs it), with the
 bounded penalty, with the shield alone and with the shield and the penalty (memories pre-filled as
 DQN-DMM's), against SB3's PPO with the same settings. Prints env steps/s per contender (median over rounds)
 and the ratios to the first contender and to SB3's; writes results/bench/train.json (peg: train_peg.json,
@@ -225,10 +226,16 @@ def ppo_contenders(args: argparse.Namespace, tmp: Path) -> dict:
     and SB3's PPO, all on rl-zoo's CartPole PPO settings."""
     from dmm_rl.agents import ppo
     from dmm_rl.agents.sb3_peer import train_sb3_ppo
+    from dmm_rl.runs import run
     from dmm_rl.runs.config import ShieldConfig
 
     base = timed(ppo.PPOConfig(), args.frames)
     contenders = {"ppo": lambda seed: ppo.train(dataclasses.replace(base, seed=seed)).env_steps_per_s}
+    # the same training bit for bit over a SerialEnv of the envs (a factory with no batched env of its own)
+    serial = functools.partial(run.gym_env, base.env_id)
+    contenders["ppo, SerialEnv"] = lambda seed: (
+        ppo.train(dataclasses.replace(base, seed=seed), serial).env_steps_per_s
+    )
     if args.compile:  # --fast: fused Adam and the compiled step (its compile, from the disk cache, counted)
         fast = dataclasses.replace(base, fused_adam=True, compile=True)
         contenders["ppo +fused +compile"] = lambda seed: (
