@@ -129,6 +129,10 @@ def test_a_restored_state_continues_the_episodes_in_progress_in_a_fresh_env():
         assert torch.equal(first[key], again[key]), key
     with pytest.raises(ValueError, match="a state of 2 envs for 3 copies"):
         fresh.load_env_state(pickle.loads(blob)[:2])
+    serial = SerialEnv(3, plain_factory)  # a SerialEnv's saved envs are refused, not put in its place
+    serial.set_seed(0)
+    with pytest.raises(ValueError, match="not the state of a VectorGymEnv"):
+        fresh.load_env_state(pickle.loads(checkpoint.env_state(serial)))
 
 
 @pytest.mark.slow  # two short training runs

@@ -75,6 +75,8 @@ class VectorGymEnv(GymWrapper):
 
     def load_env_state(self, state: list) -> None:
         """Puts :meth:`env_state`'s envs (unpickled copies) in place of the copies."""
+        if not all(isinstance(env, gymnasium.Env) for env in state):  # e.g. a SerialEnv's saved states
+            raise ValueError(f"{self.env_id}: not the state of a VectorGymEnv's envs (gymnasium envs).")
         if len(state) != len(self.vector.envs):
             copies = len(self.vector.envs)
             raise ValueError(f"{self.env_id}: a state of {len(state)} envs for {copies} copies.")
