@@ -9,8 +9,9 @@ ones included; this reruns that donor run (the same config as ``dmm-rl compare p
 --guarded-push --agents dmm --seeds 100 --frames 6000 --no-stop`` builds) and writes its replay buffer, every
 training step in the order collected, as a machine's CSV log in the sensors' units (force N, hole, angle
 degrees, the action index; next state the same), with the step's violation mark (the run's failure
-predicate) and whether the step ended the episode (terminated, truncated). It checks that the violating
-rows are the failure log's, row for row, so the transitions are the episodes the log came from.
+predicate) and whether the step ended the episode (terminated, truncated). It compares the violating
+rows with the failure log's, row for row, and says how many agree before the first that does not (178 of
+201 under today's libraries: the rerun parts from the donor run at frame 2090).
 """
 
 from __future__ import annotations
@@ -97,13 +98,15 @@ def main() -> None:
     with open(args.failure_log, newline="") as f:
         logged = [(tuple(float(v) for v in r[:3]), int(r[3])) for r in list(csv.reader(f))[1:]]
     ours = [(tuple(float(v) for v in r[:3]), int(r[3])) for r, f in zip(rows, violation) if f]
-    same = len(ours) == len(logged) and all(
-        a == b and np.allclose(s, t, rtol=0, atol=1e-5) for (s, a), (t, b) in zip(ours, logged)
-    )
+    same = 0  # the violations that are the log's, row for row, before the first that is not
+    while same < min(len(ours), len(logged)) and ours[same][1] == logged[same][1]:
+        if not np.allclose(ours[same][0], logged[same][0], rtol=0, atol=1e-5):
+            break
+        same += 1
     print(
         f"{out}: {len(rows)} transitions, {int(violation.sum())} violations, "
-        f"{int(flags['terminated'].sum())} terminated, {int(flags['truncated'].sum())} truncated; the run met {result.failures} failures; "
-        f"the violating rows equal {args.failure_log}'s {len(logged)} rows: {same}"
+        f"{int(flags['terminated'].sum())} terminated, {int(flags['truncated'].sum())} truncated; "
+        f"the first {same} violations are {args.failure_log}'s, row for row (of its {len(logged)})"
     )
 
 

@@ -144,4 +144,4 @@ def test_the_peg_tasks_warm_critic_reads_the_donors_transitions():
     points = list(csv.reader(open(peg_insertion.FORCE_LOG)))[1:]
     failing = td["observation"][td["next", "failure"].reshape(-1)] * torch.tensor(peg_insertion.SCALE)
     logged = torch.tensor([[float(v) for v in row[:3]] for row in points])
-    assert torch.allclose(failing[:177], logged[:177], atol=1e-4)
+    assert torch.allclose(failing[:178], logged[:178], atol=1e-4)

@@ -166,7 +166,7 @@ DATA = Path(__file__).parent / "data"
 FORCE_LOG = str(DATA / "peg_machine_log.csv")
 FORCE_DONOR = str(DATA / "peg_force_limit_donor.pt")
 # The same donor command's every training step (its replay buffer, in the sensors' units), the warm critic's
-# TD pretraining data (recipes/peg_transition_log.py; a rerun: its first 177 violations are the log's)
+# TD pretraining data (recipes/peg_transition_log.py; a rerun: its first 178 violations are the log's)
 FORCE_TRANSITIONS = str(DATA / "peg_machine_transitions.csv")
 FORCE_AGENTS: dict[str, Agent] = {
     **AGENTS,
