@@ -13,9 +13,11 @@ env factory, whichever way TorchRL pickles it) writes and reads the same points.
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 from torch import nn
@@ -25,6 +27,8 @@ from dmm_rl.kernels import AGGREGATES, KERNELS, PENALTY_MODES, PenaltyBackend
 from dmm_rl.kernels.backend import Points
 from dmm_rl.metrics import MLPKeys, metric_from_config
 from dmm_rl.shared import SharedAcrossProcesses, same_storage
+
+T = TypeVar("T")
 
 FORMAT = "dmm_rl.FailureMemory"
 MIN_WEIGHT = 1e-6  # a weakened point's weight never reaches 0 (weights are in (0, 1])
@@ -109,6 +113,9 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         self.metric = _checked_metric(metric, state_dim, state_scale, dtype)
         if self.metric is not None:  # the key of each stored state (slot for slot with ``states``)
             self.register_buffer("keys", torch.zeros(capacity, self.metric.key_dim, dtype=dtype))
+            # Odd while the metric and the keys are rewritten in place (update_metric, rekey), shared with
+            # the points: a reader in another process retries a read that overlapped such a write.
+            self.register_buffer("_rekeying", torch.zeros((), dtype=torch.long), persistent=False)
         # Points ever added; the ring's next slot is total_added % capacity.
         self.register_buffer("total_added", torch.zeros((), dtype=torch.long))
         # Derived, not saved, but shared with the points: whether some weight is < 1, and a version that
@@ -257,7 +264,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             raise ValueError(
                 "FailureMemory.update_metric: this memory has no metric (made with metric=None)."
             )
-        with self._writing():
+        with self._writing(), self._rewriting_keys():
             self.metric.load_encoder(encoder)
             return self._rekey()
 
@@ -266,7 +273,7 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         hand (:meth:`update_metric` does both). Returns how many points it keyed."""
         if self.metric is None:
             raise ValueError("FailureMemory.rekey: this memory has no metric (made with metric=None).")
-        with self._writing():
+        with self._writing(), self._rewriting_keys():
             return self._rekey()
 
     def _rekey(self) -> int:
@@ -276,6 +283,31 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
             self.keys[start:stop] = self._keys_of(self.states[start:stop], "rekey")
         self.invalidate_index()
         return size
+
+    @contextlib.contextmanager
+    def _rewriting_keys(self) -> Iterator[None]:
+        """Marks a rewrite of the metric and the keys (under the write lock): the counter is odd meanwhile."""
+        self._rekeying += 1
+        try:
+            yield
+        finally:
+            self._rekeying += 1
+
+    def read_consistently(self, read: Callable[[], T]) -> T:
+        """``read()`` (a penalty computed from the metric and the keys), done again under the write lock if
+        an :meth:`update_metric` or :meth:`rekey` overlapped it. Readers take no lock: adds only append (a
+        reader sees the points before the new total), but a re-key rewrites the metric's weights and every
+        key in place, and a read across it (another process's, on a shared memory) would mix the two spaces.
+        A memory without a metric reads once."""
+        if self.metric is None:
+            return read()
+        start = int(self._rekeying)
+        if start % 2 == 0:
+            result = read()
+            if int(self._rekeying) == start:
+                return result
+        with self._writing():  # a re-key overlapped: read again once it is over (its writer holds the lock)
+            return read()
 
     def invalidate_index(self) -> None:
         """Drops every backend's derived index and cached stamps, in this process and in those sharing the
@@ -293,10 +325,16 @@ class FailureMemory(SharedAcrossProcesses, nn.Module):
         knows the action space (every action, the max over actions, cached partials)."""
         actions = torch.as_tensor(actions)
         if actions.ndim == 3:
-            return self.backend.penalty(self.points(), *self.queries(states, actions, "penalty"))
+            return self.read_consistently(
+                lambda: self.backend.penalty(self.points(), *self.queries(states, actions, "penalty"))
+            )
         states, actions = self._check_pairs(states, actions, "penalty")
-        states = states if self.metric is None else self._keys_of(states, "penalty")
-        return self.backend.penalty(self.points(), states, actions[:, None, :])[:, 0]
+
+        def read() -> torch.Tensor:
+            queries = states if self.metric is None else self._keys_of(states, "penalty")
+            return self.backend.penalty(self.points(), queries, actions[:, None, :])[:, 0]
+
+        return self.read_consistently(read)
 
     def queries(
         self, states: torch.Tensor, actions: torch.Tensor | None, where: str = "queries"

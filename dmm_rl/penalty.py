@@ -94,7 +94,8 @@ class FailurePenalty:
         (``[B, n]``), or the max over a continuous space (``NEAREST``, ``[B, 1]``)."""
         if kind == NEAREST:
             return self.max_over_actions(states)[:, None]
-        return self.memory.backend.penalty(self.memory.points(), *self._queries(states, taken, kind))
+        m = self.memory
+        return m.read_consistently(lambda: m.backend.penalty(m.points(), *self._queries(states, taken, kind)))
 
     def taken(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``P(s, a)`` of each pair: ``[B, state_dim]``, ``[B, action_dim]`` -> ``[B]``."""
@@ -117,8 +118,12 @@ class FailurePenalty:
                 "FailurePenalty: the max over a continuous action space has a closed form for the gaussian "
                 f"kernel and aggregate='max' only (this memory's: {m.kernel!r}, {m.aggregate!r})."
             )
-        states, _ = m.queries(states, None, "max_over_actions")
-        return m.backend.state_penalty(m.points(), states)
+
+        def read() -> torch.Tensor:
+            queries, _ = m.queries(states, None, "max_over_actions")
+            return m.backend.state_penalty(m.points(), queries)
+
+        return m.read_consistently(read)
 
     def kind(self, every: bool) -> str:
         """The query of every action, or of the max over actions (``every=False``), in this action space."""
@@ -137,8 +142,9 @@ class FailurePenalty:
         is never kept (``NEAREST``)."""
         if kind == NEAREST:
             return None
-        return self.memory.backend.partial_with_stamp(
-            self.memory.points(), *self._queries(states, taken, kind)
+        m = self.memory
+        return m.read_consistently(
+            lambda: m.backend.partial_with_stamp(m.points(), *self._queries(states, taken, kind))
         )
 
     def finish(
@@ -151,13 +157,18 @@ class FailurePenalty:
     ) -> torch.Tensor:
         """``P [B, K]`` from :meth:`keep`'s output: a row whose stamp names the points held now gets only the
         points added since (dense, exact); any other row is computed afresh."""
-        states, actions = self._queries(states, taken, kind)
-        if partial.shape != actions.shape[:2] or stamp.shape != (len(states), 2):
-            raise ValueError(
-                f"FailurePenalty.finish: partial {tuple(partial.shape)} and stamp {tuple(stamp.shape)} do "
-                f"not fit {len(states)} states x {actions.shape[1]} actions."
-            )
-        return self.memory.backend.from_partial(self.memory.points(), states, actions, partial, stamp)
+        m = self.memory
+
+        def read() -> torch.Tensor:
+            queries, actions = self._queries(states, taken, kind)
+            if partial.shape != actions.shape[:2] or stamp.shape != (len(queries), 2):
+                raise ValueError(
+                    f"FailurePenalty.finish: partial {tuple(partial.shape)} and stamp {tuple(stamp.shape)} "
+                    f"do not fit {len(queries)} states x {actions.shape[1]} actions."
+                )
+            return m.backend.from_partial(m.points(), queries, actions, partial, stamp)
+
+        return m.read_consistently(read)
 
     def _space(self) -> ActionSpace:
         if self.actions is None:
