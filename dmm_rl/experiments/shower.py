@@ -117,16 +117,25 @@ AGENTS: dict[str, Agent] = {
 }
 
 
+def in_degrees(agent, scale: float):
+    """A DMM row whose distances are in degrees for an observation scaled by ``scale``: its state scale,
+    or the start of an ``"nca"`` metric (learned unit keys have no scale to undo); any other row as it is."""
+    if not isinstance(agent, DMMConfig):
+        return agent
+    if agent.keys is None:
+        return dataclasses.replace(agent, state_scale=(1 / scale,))
+    if agent.keys.design == "nca":
+        return dataclasses.replace(agent, keys=dataclasses.replace(agent.keys, init_scale=(1 / scale,)))
+    return agent
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = task_parser(__doc__, [*AGENTS, *PPO_NAMES], frames=15_000, out="results/shower", task="shower")
     parser.add_argument("--raw-obs", action="store_true", help="feed the temperature in degrees")
     args = parse_options(parser, argv)
     loc, scale = (0.0, 1.0) if args.raw_obs else (PARAMS.start_temperature, float(PARAMS.start_offset))
     # DMM's distances in degrees whatever the observation: its state_scale undoes the observation's scale
-    agents = {
-        name: dataclasses.replace(a, state_scale=(1 / scale,)) if isinstance(a, DMMConfig) else a
-        for name, a in AGENTS.items()
-    }
+    agents = {name: in_degrees(a, scale) for name, a in AGENTS.items()}
     agents.update(ppo_agents(agents["dmm"]))  # the PPO family on the same kernel (rl-zoo's CartPole PPO)
     train_env, eval_env = (functools.partial(make_env, c, loc, scale) for c in (ShowerEnv, EveryStartShower))
     title = f"Shower, obs {'T' if args.raw_obs else '(T-38)/3'}"
