@@ -44,6 +44,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import gymnasium
 import torch
 
 from dmm_rl import FailureMemory, atomic
@@ -82,11 +83,15 @@ def dmm_rl_run(config: DQNConfig, make_env=None) -> float:
     return train(config, make_env).env_steps_per_s
 
 
-def sb3_block_times(config: DQNConfig) -> list[tuple[int, float, float]]:
-    """(frames, collection seconds, training seconds) of each block of SB3's DQN with the same settings:
-    a rollout, then its gradient steps."""
-    from stable_baselines3 import DQN
+def sb3_block_times(config) -> list[tuple[int, float, float]]:
+    """(frames, collection seconds, training seconds) of each block of SB3's DQN with the same settings
+    (SB3's PPO on ``num_envs`` envs for a ``PPOConfig``): a rollout, then its gradient steps."""
+    from stable_baselines3 import DQN, PPO
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from dmm_rl.agents.ppo import PPOConfig
+    from dmm_rl.agents.sb3_peer import sb3_ppo_kwargs
 
     torch.set_num_threads(1)
 
@@ -108,12 +113,18 @@ def sb3_block_times(config: DQNConfig) -> list[tuple[int, float, float]]:
             self.end = time.perf_counter()
 
     blocks = Blocks()
-    DQN("MlpPolicy", config.env_id, **sb3_kwargs(config)).learn(config.max_frames, callback=blocks)
+    if isinstance(config, PPOConfig):
+        envs = DummyVecEnv([lambda: gymnasium.make(config.env_id)] * config.num_envs)
+        model = PPO("MlpPolicy", envs, **sb3_ppo_kwargs(config))
+    else:
+        model = DQN("MlpPolicy", config.env_id, **sb3_kwargs(config))
+    model.learn(config.max_frames, callback=blocks)
     return blocks.times
 
 
-def block_times(config: DQNConfig) -> list[tuple[int, float, float]]:
-    """(frames, collection seconds, learning seconds) of each block of a sequential run of ``config``: the
+def block_times(config) -> list[tuple[int, float, float]]:
+    """(frames, collection seconds, learning seconds) of each block of a sequential run of ``config`` (a
+    ``DQNConfig``, a ``PPOConfig``: any registered algorithm's): the
     loop's time between two blocks' learning (collection, counting), and ``learn`` (the buffer, the
     sample, the gradient steps)."""
     from dmm_rl.agents.dqn import make_trainer
