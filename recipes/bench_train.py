@@ -124,9 +124,8 @@ def sb3_block_times(config) -> list[tuple[int, float, float]]:
 
 def block_times(config) -> list[tuple[int, float, float]]:
     """(frames, collection seconds, learning seconds) of each block of a sequential run of ``config`` (a
-    ``DQNConfig``, a ``PPOConfig``: any registered algorithm's): the
-    loop's time between two blocks' learning (collection, counting), and ``learn`` (the buffer, the
-    sample, the gradient steps)."""
+    ``DQNConfig``, a ``PPOConfig``: any registered algorithm's): the loop's time between two blocks'
+    learning (collection, counting), and ``learn`` (the buffer, the sample, the gradient steps)."""
     from dmm_rl.agents.dqn import make_trainer
 
     torch.set_num_threads(1)
