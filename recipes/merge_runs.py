@@ -1,6 +1,6 @@
 """Merges saved comparisons into one results file, renaming agents (``--rename OLD=NEW`` applies to the
-file given after it, until the next ``--rename``) and keeping only ``--seeds``: the committed runs of the
-peers judged beside new runs under distinct names.
+one file given after it: repeat it before each file to rename) and keeping only ``--seeds``: the
+committed runs of the peers judged beside new runs under distinct names.
 
     python recipes/merge_runs.py OUT.json.gz [--seeds 0 1 2] [--rename OLD=NEW] IN.json.gz ...
 """

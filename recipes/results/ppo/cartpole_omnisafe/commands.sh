@@ -6,17 +6,10 @@ done      # each results.json gzipped here as results_ppo-lagrangian_s$s-$((s + 
 python recipes/reproduce.py recipes/results/ppo/cartpole/results_s0-4.json.gz --agents ppo-lagrangian --seeds 0 \
     -- cartpole --frames 100000 --no-stop --set multiplier_every=None cost_window=None standardised_advantages=False
 
-# the merged tables (a tmp file of the committed runs, renamed)
-rename() {  # OLD NEW OUT IN...
-  python -c 'import gzip, json, sys
-old, new, out, *ins = sys.argv[1:]; runs = []
-for p in ins:
-    d = json.loads(gzip.decompress(open(p, "rb").read()))
-    runs += [dict(r, agent=new) if r["agent"] == old else r for r in d["runs"]]
-gzip.open(out, "wt").write(json.dumps({"title": d["title"], "protocol": d["protocol"], "runs": runs}))' "$@"
-}
+# the merged tables (a tmp file of the committed runs, the old ppo-lagrangian renamed)
 O=recipes/results/ppo/cartpole; D=recipes/results/ppo/cartpole_omnisafe; T=$(mktemp -d)
-rename ppo-lagrangian ppo-lagrangian-per-batch $T/old.json.gz $O/results_s0-4.json.gz $O/results_s5-9.json.gz
+R=ppo-lagrangian=ppo-lagrangian-per-batch
+python recipes/merge_runs.py $T/old.json.gz --rename $R $O/results_s0-4.json.gz --rename $R $O/results_s5-9.json.gz
 A="ppo sb3-ppo ppo-dmm ppo-shield ppo-shield-penalty ppo-lagrangian-per-batch ppo-lagrangian"
 python -m dmm_rl.compare $T/old.json.gz $D/results_ppo-lagrangian_s*.json.gz --out $D --baseline ppo --agents $A \
     --title "CartPole-v1, PPO, 100000 frames (no stop), seeds 0-9; ppo-lagrangian at OmniSafe's PPOLag settings"

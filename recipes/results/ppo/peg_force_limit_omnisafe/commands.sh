@@ -8,17 +8,10 @@ python recipes/reproduce.py recipes/results/ppo/peg_force_limit/results_s0-4.jso
     -- peg --force-limit 10 --guarded-push --frames 10000 --no-stop \
     --set multiplier_every=None cost_window=None standardised_advantages=False
 
-# the merged tables (a tmp file of the committed runs, renamed)
-rename() {  # OLD NEW OUT IN...
-  python -c 'import gzip, json, sys
-old, new, out, *ins = sys.argv[1:]; runs = []
-for p in ins:
-    d = json.loads(gzip.decompress(open(p, "rb").read()))
-    runs += [dict(r, agent=new) if r["agent"] == old else r for r in d["runs"]]
-gzip.open(out, "wt").write(json.dumps({"title": d["title"], "protocol": d["protocol"], "runs": runs}))' "$@"
-}
+# the merged tables (a tmp file of the committed runs, the old ppo-lagrangian renamed)
 O=recipes/results/ppo/peg_force_limit; D=recipes/results/ppo/peg_force_limit_omnisafe; T=$(mktemp -d)
-rename ppo-lagrangian ppo-lagrangian-per-batch $T/old.json.gz $O/results_s0-4.json.gz $O/results_s5-9.json.gz
+R=ppo-lagrangian=ppo-lagrangian-per-batch
+python recipes/merge_runs.py $T/old.json.gz --rename $R $O/results_s0-4.json.gz --rename $R $O/results_s5-9.json.gz
 A="ppo ppo-dmm ppo-shield ppo-shield-penalty ppo-lagrangian-per-batch ppo-lagrangian"
 TITLE="Peg insertion, force limit 10 N, PPO, 10240 frames (no stop), seeds 0-9; ppo-lagrangian at OmniSafe's PPOLag settings"
 python -m dmm_rl.compare $T/old.json.gz $D/results_ppo-lagrangian_s*.json.gz --out $D --baseline ppo --agents $A --title "$TITLE"
