@@ -13,11 +13,12 @@ import time
 
 import pytest
 import torch
+from multisets import failing, held
 from torchrl.collectors import MultiAsyncCollector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, GymEnv, ParallelEnv, TransformedEnv
 
-from dmm_rl import DMMReward, FailureMemory, FailureRecorder, terminated_not_truncated
+from dmm_rl import DMMReward, FailureMemory, FailureRecorder
 from dmm_rl.metrics import MLPKeys
 from dmm_rl.penalty import FailurePenalty
 from dmm_rl.transforms import CACHE_KEY, CachedReward, reward_below
@@ -58,20 +59,6 @@ def shaped_env(memory: FailureMemory, predicate=None) -> TransformedEnv:
     return TransformedEnv(
         GymEnv("CartPole-v1"), Compose(FailureRecorder(memory, predicate), DMMReward(memory, lam=LAM))
     )
-
-
-def rows(states: torch.Tensor, actions: torch.Tensor) -> list[tuple]:
-    return sorted(map(tuple, torch.cat([states.double(), actions.double()], -1).tolist()))
-
-
-def failing(data) -> list[tuple]:
-    data = data.reshape(-1)
-    failed = terminated_not_truncated(data).reshape(-1)
-    return rows(data["observation"][failed], data["action"][failed])
-
-
-def held(memory: FailureMemory) -> list[tuple]:
-    return rows(memory.states[: len(memory)], memory.actions[: len(memory)])
 
 
 def assert_keyed(memory: FailureMemory) -> None:
@@ -150,7 +137,7 @@ def test_collector_workers_penalise_in_the_new_space(collector_class):
     ``update_metric`` after the first batch. A MultiSyncCollector's workers collect a batch only when asked,
     so every later batch is wholly in the new space. A MultiAsyncCollector's workers run ahead: each
     worker's batch in flight at the update may hold old-space rows first, then new ones (never back), and
-    every batch after those (at most one per worker) is wholly new."""
+    every other batch is wholly new: at most one batch per worker is not, arriving in any order."""
     memory = filled_memory().share_memory()
     size, old = len(memory), snapshot(memory)
     workers = 2
@@ -186,7 +173,9 @@ def test_collector_workers_penalise_in_the_new_space(collector_class):
     if collector_class is MultiSyncCollector:
         assert spaces == ["new"] * len(spaces)
     else:
-        assert "mixed" not in spaces[workers:]  # every worker's next batch is wholly new
+        # at most one batch per worker is not wholly new (the one in flight at the update); the workers'
+        # batches arrive in any order, so that batch may come after another worker's new ones
+        assert spaces.count("mixed") <= workers
     assert len(memory) == size  # frozen: nothing recorded in the workers
     assert_keyed(memory)
 

@@ -10,33 +10,19 @@ import warnings
 
 import pytest
 import torch
+from multisets import failing, held
 from torchrl.collectors import MultiAsyncCollector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import GymEnv, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from dmm_rl import DMMReward, FailureMemory, FailureRecorder, flagged, terminated_not_truncated
+from dmm_rl import DMMReward, FailureMemory, FailureRecorder, flagged
 
 pytestmark = pytest.mark.slow  # worker processes (ParallelEnv, collectors, spawn)
 
 
 def recorded_env(memory: FailureMemory | None) -> TransformedEnv:
     return TransformedEnv(GymEnv("CartPole-v1"), FailureRecorder(memory))
-
-
-def rows(states: torch.Tensor, actions: torch.Tensor) -> list[tuple]:
-    """The (s, a) pairs as a sorted list: a multiset to compare."""
-    return sorted(map(tuple, torch.cat([states, actions.float()], -1).tolist()))
-
-
-def failing(data) -> list[tuple]:
-    data = data.reshape(-1)
-    failed = terminated_not_truncated(data).reshape(-1)
-    return rows(data["observation"][failed], data["action"][failed])
-
-
-def held(memory: FailureMemory) -> list[tuple]:
-    return rows(memory.states[: len(memory)], memory.actions[: len(memory)])
 
 
 @pytest.mark.parametrize("factory", ["partial", "lambda"])
